@@ -1,0 +1,29 @@
+# A laptop run: 256 SI Gaussian simulations at Nside 64 on threads.
+#   ensemble simulate configs/laptop.yaml      # build (rerun to resume; raise sims.stop to append)
+#   ensemble measure configs/laptop.yaml       # measure the store into results
+generator:
+  kind: gaussian-si        # gaussian-si | planted | lcdm | white-noise | striped-noise
+  nside: 64
+  lmax: 191
+  fwhm_arcmin: 60.0
+  pixwin: false
+  root_seed: 2026
+  spectrum: toy            # toy (dimensionless) | planck2018 (uK^2)
+simulate:
+  store: laptop-maps.zarr
+  sims: {start: 0, stop: 256}
+  chunk_size: 16
+  observed:                # a planted anisotropy stands in for the sky
+    kind: planted
+    root_seed: 1
+    params: {strength: 1.0}
+    sim: 0
+measure:
+  source: store            # store | stream (draw sims without storing maps)
+  results: laptop-results.zarr
+  group: galcut-33
+  thresholds: {start: -2.0, stop: 2.0, num: 33}
+  mask: {kind: galactic-cut, latitude_deg: 12.7}
+  directions_nside: 8
+compute:
+  scheduler: threads

@@ -1,0 +1,101 @@
+"""Masks as footprints: the unmasked pixels, their local frames and their D weights."""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from . import sphere
+from .validation import check_nside
+from .weights import d_weights
+
+
+@dataclass(frozen=True, eq=False)
+class Footprint:
+    """The unmasked part of a RING-ordered HEALPix sky.
+
+    mask: bool ``(npix,)``, True where pixels enter the sums; weights: D-weights method
+    (``ensemble.weights.METHODS``); name: label recorded in results.
+    """
+
+    mask: np.ndarray
+    weights_method: str = "exponential"
+    name: str = "mask"
+
+    def __post_init__(self):
+        mask = np.asarray(self.mask)
+        if mask.ndim != 1:
+            raise ValueError(f"mask {self.name!r}: expected a 1-D HEALPix map, got shape {mask.shape}")
+        check_nside(mask.size, f"mask {self.name!r}")
+        if mask.dtype != bool:
+            values = np.unique(mask)
+            if not np.all(np.isin(values, (0, 1))):
+                raise ValueError(
+                    f"mask {self.name!r}: expected a binary mask (0/1 or bool), got values such as "
+                    f"{values[(values != 0) & (values != 1)][:3]}; threshold it first"
+                )
+            mask = mask.astype(bool)
+        if not mask.any():
+            raise ValueError(f"mask {self.name!r}: no unmasked pixel (empty mask)")
+        mask.setflags(write=False)
+        object.__setattr__(self, "mask", mask)
+
+    @classmethod
+    def full_sky(cls, nside: int, **kwargs) -> "Footprint":
+        """The whole sphere."""
+        return cls(np.ones(sphere.nside_to_npix(nside), bool), name="full-sky", **kwargs)
+
+    @property
+    def nside(self) -> int:
+        return sphere.npix_to_nside(self.mask.size)
+
+    @cached_property
+    def pixels(self) -> np.ndarray:
+        """Indices of the unmasked pixels, int64 ``(n,)``."""
+        return np.flatnonzero(self.mask).astype(np.int64)
+
+    @property
+    def fsky(self) -> float:
+        """Unmasked fraction of the sphere."""
+        return self.pixels.size / self.mask.size
+
+    @property
+    def pixel_area(self) -> float:
+        """Solid angle of one pixel (sr)."""
+        return 4 * np.pi / self.mask.size
+
+    @cached_property
+    def frames(self) -> tuple[np.ndarray, np.ndarray]:
+        """``e_θ, e_φ`` of the unmasked pixels, each C-contiguous float64 ``(n, 3)``."""
+        e_theta, e_phi = sphere.local_frames(self.nside)
+        return np.ascontiguousarray(e_theta[self.pixels]), np.ascontiguousarray(e_phi[self.pixels])
+
+    @cached_property
+    def weights(self) -> np.ndarray:
+        """D weights of the unmasked pixels ``(n,)``, mean 1; exactly 1 on the full sky."""
+        if self.mask.all():
+            return np.ones(self.pixels.size)
+        return d_weights(sphere.pixel_vectors(self.nside)[self.pixels], self.weights_method)
+
+    @cached_property
+    def digest(self) -> str:
+        """Short hash of the mask pixels, recorded with results."""
+        return hashlib.sha256(np.packbits(self.mask).tobytes()).hexdigest()[:16]
+
+    def attrs(self) -> dict:
+        """Provenance attributes of this footprint."""
+        return {
+            "mask": self.name,
+            "mask_sha256": self.digest,
+            "fsky": self.fsky,
+            "d_weights": self.weights_method,
+        }
+
+
+def galactic_cut(nside: int, latitude_deg: float) -> np.ndarray:
+    """Bool mask ``(npix,)`` that removes |b| < ``latitude_deg`` (assuming Galactic coordinates)."""
+    z = sphere.pixel_vectors(nside)[:, 2]
+    return np.abs(z) >= np.sin(np.radians(latitude_deg))

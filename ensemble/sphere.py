@@ -1,0 +1,156 @@
+"""HEALPix geometry and spherical-harmonic transforms (ducc0), RING ordering throughout.
+
+Conventions: θ is colatitude, φ longitude; alms are healpy-ordered (m-major, ``m ≤ l``),
+complex128, ``lmax == mmax``. Derivatives follow ``healpy.alm2map_der1``:
+``u_;θ = ∂u/∂θ`` and ``u_;φ = (1/sinθ) ∂u/∂φ``.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import ducc0
+import numpy as np
+
+__all__ = [
+    "nside_to_npix",
+    "npix_to_nside",
+    "ring_info",
+    "alm_size",
+    "alm_ls",
+    "almxfl",
+    "synthesis",
+    "synthesis_with_derivatives",
+    "map2alm",
+    "rotate_alm",
+    "pixel_vectors",
+    "local_frames",
+]
+
+
+def nside_to_npix(nside: int) -> int:
+    """Number of pixels of a HEALPix map of resolution ``nside``."""
+    return 12 * int(nside) ** 2
+
+
+def npix_to_nside(npix: int) -> int:
+    """Inverse of :func:`nside_to_npix`; ValueError if ``npix`` is not 12·Nside²."""
+    nside = int(round(np.sqrt(npix / 12)))
+    if 12 * nside * nside != npix or nside < 1 or nside & (nside - 1):
+        raise ValueError(f"{npix} pixels is not a HEALPix map (12*Nside^2 with Nside a power of 2)")
+    return nside
+
+
+@lru_cache(maxsize=16)
+def ring_info(nside: int) -> dict[str, np.ndarray]:
+    """ducc0 ring geometry (theta, phi0, nphi, ringstart) of the RING-ordered grid."""
+    return ducc0.healpix.Healpix_Base(int(nside), "RING").sht_info()
+
+
+def alm_size(lmax: int) -> int:
+    """Number of complex coefficients for ``lmax == mmax``."""
+    return (lmax + 1) * (lmax + 2) // 2
+
+
+@lru_cache(maxsize=16)
+def alm_ls(lmax: int) -> np.ndarray:
+    """The multipole l of every alm index (healpy order), int64, shape (alm_size,)."""
+    return np.concatenate([np.arange(m, lmax + 1) for m in range(lmax + 1)])
+
+
+def almxfl(alm: np.ndarray, fl: np.ndarray) -> np.ndarray:
+    """Multiply alms ``(..., nalm)`` by a transfer function ``fl[l]`` (a new array)."""
+    lmax = alm_lmax(alm.shape[-1])
+    return alm * np.asarray(fl)[alm_ls(lmax)]
+
+
+def alm_lmax(nalm: int) -> int:
+    """lmax of an alm array of length ``nalm`` (``lmax == mmax``)."""
+    lmax = int((np.sqrt(8 * nalm + 1) - 3) / 2)
+    if alm_size(lmax) != nalm:
+        raise ValueError(f"{nalm} coefficients is not a triangular alm array")
+    return lmax
+
+
+def _as_batch(alm: np.ndarray) -> tuple[np.ndarray, bool]:
+    alm = np.asarray(alm)
+    return (alm[None], True) if alm.ndim == 1 else (alm, False)
+
+
+def synthesis(alm: np.ndarray, nside: int, spin: int = 0, nthreads: int = 1) -> np.ndarray:
+    """Maps from alms: spin 0 ``(nalm,) -> (npix,)``; spin 2 ``(2, nalm) [E, B] -> (2, npix) [Q, U]``."""
+    alm = np.asarray(alm, dtype=np.complex128)
+    lmax = alm_lmax(alm.shape[-1])
+    batch = alm.reshape(1, -1) if spin == 0 else alm
+    out = ducc0.sht.synthesis(alm=batch, lmax=lmax, spin=spin, nthreads=nthreads, **ring_info(nside))
+    return out[0] if spin == 0 else out
+
+
+def synthesis_with_derivatives(
+    alm: np.ndarray, nside: int, nthreads: int = 1, dtype=np.float64
+) -> np.ndarray:
+    """Field and first derivatives from scalar alms.
+
+    alm: ``(nalm,)`` or ``(nsim, nalm)``; returns ``(3, npix)`` or ``(nsim, 3, npix)`` holding
+    ``u, ∂u/∂θ, (1/sinθ) ∂u/∂φ`` (per radian) in ``dtype``.
+    """
+    alm, single = _as_batch(np.asarray(alm, dtype=np.complex128))
+    lmax = alm_lmax(alm.shape[-1])
+    geom = ring_info(nside)
+    out = np.empty((alm.shape[0], 3, nside_to_npix(nside)), dtype=np.float64)
+    for i, a in enumerate(alm):
+        a = a[None]
+        ducc0.sht.synthesis(alm=a, lmax=lmax, spin=0, nthreads=nthreads, map=out[i, :1], **geom)
+        ducc0.sht.synthesis_deriv1(alm=a, lmax=lmax, nthreads=nthreads, map=out[i, 1:], **geom)
+    out = out.astype(dtype, copy=False)
+    return out[0] if single else out
+
+
+def map2alm(maps: np.ndarray, lmax: int, spin: int = 0, niter: int = 3, nthreads: int = 1) -> np.ndarray:
+    """Alms of a full-sky RING map by quadrature plus ``niter`` Jacobi iterations (as healpy).
+
+    spin 0: ``(npix,) -> (nalm,)``; spin 2: ``(2, npix) [Q, U] -> (2, nalm) [E, B]``.
+    """
+    maps = np.asarray(maps, dtype=np.float64)
+    maps2 = maps.reshape(1, -1) if spin == 0 else maps
+    nside = npix_to_nside(maps2.shape[-1])
+    geom = ring_info(nside)
+    weight = 4 * np.pi / maps2.shape[-1]
+
+    def adjoint(m):
+        return ducc0.sht.adjoint_synthesis(map=m * weight, lmax=lmax, spin=spin, nthreads=nthreads, **geom)
+
+    alm = adjoint(maps2)
+    for _ in range(niter):
+        model = ducc0.sht.synthesis(alm=alm, lmax=lmax, spin=spin, nthreads=nthreads, **geom)
+        alm += adjoint(maps2 - model)
+    return alm[0] if spin == 0 else alm
+
+
+def rotate_alm(alm: np.ndarray, psi: float, theta: float, phi: float, nthreads: int = 1) -> np.ndarray:
+    """Rotate scalar alms ``(nalm,)`` by the ZYZ Euler angles (radians); returns a new array."""
+    alm = np.asarray(alm, dtype=np.complex128)
+    return ducc0.sht.rotate_alm(alm=alm, lmax=alm_lmax(alm.size), psi=psi, theta=theta, phi=phi, nthreads=nthreads)
+
+
+@lru_cache(maxsize=16)
+def _angles(nside: int) -> tuple[np.ndarray, np.ndarray]:
+    base = ducc0.healpix.Healpix_Base(int(nside), "RING")
+    ang = base.pix2ang(np.arange(nside_to_npix(nside)))
+    return ang[:, 0], ang[:, 1]
+
+
+def pixel_vectors(nside: int) -> np.ndarray:
+    """Unit vectors of the pixel centres, float64 ``(npix, 3)``."""
+    theta, phi = _angles(nside)
+    st = np.sin(theta)
+    return np.stack([st * np.cos(phi), st * np.sin(phi), np.cos(theta)], axis=-1)
+
+
+def local_frames(nside: int) -> tuple[np.ndarray, np.ndarray]:
+    """Local unit vectors ``e_θ, e_φ`` at the pixel centres, each float64 ``(npix, 3)``."""
+    theta, phi = _angles(nside)
+    ct, st, cp, sp = np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi)
+    e_theta = np.stack([ct * cp, ct * sp, -st], axis=-1)
+    e_phi = np.stack([-sp, cp, np.zeros_like(phi)], axis=-1)
+    return e_theta, e_phi

@@ -1,0 +1,60 @@
+"""The fused numba kernel against the independent numpy reference, on random maps and masks."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ensemble import masks, sphere, statistics
+
+from .reference import reference_statistics
+
+
+def random_case(seed, nside, keep, n_nu, dnu, lo, step):
+    rng = np.random.default_rng(seed)
+    npix = sphere.nside_to_npix(nside)
+    maps = rng.standard_normal((3, npix)) * np.array([1.0, 3.0, 2.0])[:, None]
+    mask = rng.random(npix) < keep
+    mask[rng.integers(npix)] = True
+    return maps, mask, lo + step * np.arange(n_nu), dnu
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    nside=st.sampled_from([4, 8, 16]),
+    keep=st.floats(0.05, 1.0),
+    n_nu=st.integers(1, 40),
+    dnu=st.floats(0.01, 1.5),
+    lo=st.floats(-2.5, 0.5),
+    step=st.floats(0.01, 0.5),
+    dtype=st.sampled_from([np.float32, np.float64]),
+)
+def test_fused_kernel_equals_per_threshold_reference(seed, nside, keep, n_nu, dnu, lo, step, dtype):
+    maps, mask, nu, dnu = random_case(seed, nside, keep, n_nu, dnu, lo, step)
+    maps = maps.astype(dtype)
+    footprint = masks.Footprint(mask, weights_method="uniform")
+    ref = reference_statistics(maps, mask, nu, dnu, np.ones(mask.sum()))
+    thresholds = statistics.Thresholds(tuple(nu), dnu)
+    if np.any(ref["counts"] == 0):
+        with pytest.raises(ValueError, match="no unmasked pixel"):
+            statistics.measure(maps, footprint, thresholds)
+        return
+    ds = statistics.measure(maps, footprint, thresholds)
+    np.testing.assert_array_equal(ds.bin_pixels.values, ref["counts"])
+    np.testing.assert_allclose(ds.tensor.values, ref["tensor"], rtol=1e-10, atol=0)
+    np.testing.assert_allclose(ds.trace.values, ref["tensor"][:, 0] + ref["tensor"][:, 1], rtol=1e-10)
+    np.testing.assert_allclose(ds.alpha.values, ref["alpha"], rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(ds.M.values, ref["M"], rtol=1e-10, atol=1e-10 * np.abs(ref["M"]).max())
+    np.testing.assert_allclose(float(ds.D), ref["D"], rtol=1e-10)
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), method=st.sampled_from(["exponential", "least-squares"]))
+def test_weighted_d_tensor_equals_reference(seed, method):
+    maps, _, nu, dnu = random_case(seed, 16, 1.0, 5, 0.5, -1.0, 0.5)
+    footprint = masks.Footprint(masks.galactic_cut(16, 20.0), weights_method=method)
+    ref = reference_statistics(maps, footprint.mask, nu, dnu, footprint.weights)
+    ds = statistics.measure(maps, footprint, statistics.Thresholds(tuple(nu), dnu))
+    np.testing.assert_allclose(ds.M.values, ref["M"], rtol=1e-10)
+    np.testing.assert_allclose(float(ds.D), ref["D"], rtol=1e-10)

@@ -1,0 +1,78 @@
+"""Sphere tools: derivatives, transforms, frames and beams against analytic and healpy values."""
+
+import healpy as hp
+import numpy as np
+import pytest
+
+from ensemble import beams, sphere
+
+
+def analytic_field(theta, phi):
+    """u = 0.7 Y10 + 2 Re(Y11) + 2 Re(0.5i Y22) − 0.3 Y30 with ∂θu and (1/sinθ)∂φu."""
+    c, s = np.cos(theta), np.sin(theta)
+    k10, k11, k22, k30 = np.sqrt(3 / (4 * np.pi)), np.sqrt(3 / (8 * np.pi)), 0.25 * np.sqrt(15 / (2 * np.pi)), 0.25 * np.sqrt(7 / np.pi)
+    u = 0.7 * k10 * c - 2 * k11 * s * np.cos(phi) - k22 * s**2 * np.sin(2 * phi) - 0.3 * k30 * (5 * c**3 - 3 * c)
+    du_theta = -0.7 * k10 * s - 2 * k11 * c * np.cos(phi) - 2 * k22 * s * c * np.sin(2 * phi) - 0.3 * k30 * (-15 * c**2 * s + 3 * s)
+    du_phi = 2 * k11 * np.sin(phi) - 2 * k22 * s * np.cos(2 * phi)
+    return np.stack([u, du_theta, du_phi])
+
+
+def test_derivatives_match_analytic_ylm():
+    nside, lmax = 32, 10
+    alm = np.zeros(sphere.alm_size(lmax), complex)
+    alm[hp.Alm.getidx(lmax, 1, 0)] = 0.7
+    alm[hp.Alm.getidx(lmax, 1, 1)] = 1.0
+    alm[hp.Alm.getidx(lmax, 2, 2)] = 0.5j
+    alm[hp.Alm.getidx(lmax, 3, 0)] = -0.3
+    theta, phi = hp.pix2ang(nside, np.arange(hp.nside2npix(nside)))
+    np.testing.assert_allclose(sphere.synthesis_with_derivatives(alm, nside), analytic_field(theta, phi), rtol=0, atol=1e-10)
+
+
+def test_derivatives_agree_with_healpy():
+    nside, lmax = 64, 191
+    alm = hp.synalm(1.0 / (np.arange(lmax + 1) + 10.0) ** 2, lmax=lmax, new=True)
+    ours = sphere.synthesis_with_derivatives(alm, nside)
+    np.testing.assert_allclose(ours, np.array(hp.alm2map_der1(alm, nside)), rtol=0, atol=1e-10 * np.abs(ours).max())
+
+
+@pytest.mark.parametrize("spin", [0, 2])
+def test_map2alm_agrees_with_healpy(spin):
+    nside, lmax = 32, 95
+    rng = np.random.default_rng(3)
+    maps = rng.standard_normal((3, hp.nside2npix(nside)))
+    ref = hp.map2alm(maps, lmax=lmax, iter=3, pol=True)
+    if spin == 0:
+        np.testing.assert_allclose(sphere.map2alm(maps[0], lmax, niter=3), ref[0], atol=1e-10)
+    else:
+        np.testing.assert_allclose(sphere.map2alm(maps[1:], lmax, spin=2, niter=3), ref[1:], atol=1e-10)
+
+
+def test_map2alm_inverts_synthesis_of_band_limited_map():
+    nside, lmax = 64, 127
+    alm = hp.synalm(np.ones(lmax + 1), lmax=lmax, new=True)
+    rec = sphere.map2alm(sphere.synthesis(alm, nside), lmax, niter=3)
+    assert np.max(np.abs(rec - alm)) < 1e-3 * np.max(np.abs(alm))
+    assert np.max(np.abs(sphere.map2alm(sphere.synthesis(alm, nside), lmax, niter=0) - alm)) > np.max(np.abs(rec - alm))
+
+
+def test_local_frames_are_orthonormal_and_right_handed():
+    r = sphere.pixel_vectors(16)
+    e_theta, e_phi = sphere.local_frames(16)
+    for a, b in [(r, e_theta), (r, e_phi), (e_theta, e_phi)]:
+        np.testing.assert_allclose(np.einsum("pi,pi->p", a, b), 0, atol=1e-14)
+    for v in (r, e_theta, e_phi):
+        np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1, atol=1e-14)
+    np.testing.assert_allclose(np.cross(e_theta, e_phi), r, atol=1e-14)
+    np.testing.assert_allclose(r, np.array(hp.pix2vec(16, np.arange(hp.nside2npix(16)))).T, atol=1e-14)
+
+
+@pytest.mark.parametrize("spin,column", [(0, 0), (2, 1)])
+def test_gaussian_beam_matches_healpy(spin, column):
+    ours = beams.gaussian_beam(60.0, 383, spin=spin)
+    np.testing.assert_allclose(ours, hp.gauss_beam(np.radians(1.0), 383, pol=True)[:, column], rtol=1e-12)
+
+
+def test_nside_validation():
+    assert sphere.npix_to_nside(12 * 64**2) == 64
+    with pytest.raises(ValueError, match="not a HEALPix map"):
+        sphere.npix_to_nside(1000)
