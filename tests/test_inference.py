@@ -1,0 +1,114 @@
+"""Inference: hand counts, calibration on SI maps, power against a planted anisotropy, laziness."""
+
+import dask
+import dask.array as da
+import numpy as np
+import pytest
+import scipy.stats
+import xarray as xr
+
+from ensemble import beams, generators, inference, masks, statistics
+
+
+def table(alpha, d, sims=True):
+    alpha = np.asarray(alpha, float)
+    dims = ("sim", "nu") if sims else ("nu",)
+    ds = xr.Dataset({"alpha": (dims, alpha), "trace": (dims, alpha * 2), "D": (dims[:-1], np.asarray(d, float))},
+                    coords={"nu": np.linspace(-1, 1, alpha.shape[-1])})
+    return ds.assign_attrs(dnu=0.5, nside=16)
+
+
+def test_index_limits_and_p_values_by_hand():
+    sims = table(np.array([[5, 1, 4, 2, 3, 9, 7, 8, 6, 0]]).T * 0.1, [1.0, 1.3, 1.1, 1.1, 1.2, 1.0, 1.4, 1.1, 1.5, 1.05])
+    obs = table([0.4], 1.1, sims=False)
+    out = inference.infer(obs, sims, combine=False)
+    # sorted 0..9; N = 10: median index 5, 0.34*10 -> 3 indices each side
+    np.testing.assert_allclose(out.alpha.sel(result=["value", "median", "low", "high"]).values[0], [0.4, 0.5, 0.2, 0.8])
+    # sims <= 0.4: {0, .1, .2, .3, .4} = 5 -> (5 + 1)/11
+    assert float(out.alpha.sel(result="p")[0]) == pytest.approx(6 / 11)
+    # D: sims >= 1.1 (ties included): 1.3, 1.1, 1.1, 1.2, 1.4, 1.1, 1.5 = 7 -> 8/11
+    assert float(out.D.sel(result="p")) == pytest.approx(8 / 11)
+    exact = inference.infer(obs, sims, estimator="exact", combine=False)
+    assert float(exact.alpha.sel(result="p")[0]) == pytest.approx(4 / 10)  # strictly below
+    assert float(exact.D.sel(result="p")) == pytest.approx(4 / 10)  # strictly above: 1.3, 1.2, 1.4, 1.5
+    quant = inference.infer(obs, sims, limits="quantile", combine=False)
+    np.testing.assert_allclose(quant.alpha.sel(result=["median", "low", "high"]).values[0],
+                               np.quantile(np.arange(10) * 0.1, [0.5, 0.16, 0.84]))
+
+
+def test_mismatched_thresholds_are_refused():
+    sims = table(np.random.default_rng(0).random((5, 3)), np.ones(5))
+    obs = table([0.5, 0.5, 0.5, 0.5], 1.0, sims=False)
+    with pytest.raises(ValueError, match="mismatched thresholds"):
+        inference.infer(obs, sims)
+    obs = table([0.5, 0.5, 0.5], 1.0, sims=False).assign_attrs(dnu=0.25)
+    with pytest.raises(ValueError, match="mismatched dnu"):
+        inference.infer(obs, sims)
+
+
+@pytest.fixture(scope="module")
+def small_ensemble():
+    """600 SI maps at Nside 32 (3° beam), 21 thresholds on a 78% cut."""
+    nside, lmax = 32, 95
+    gen = generators.GaussianSI(np.ones(lmax + 1), nside, root_seed=7, bl=beams.gaussian_beam(180.0, lmax))
+    footprint = masks.Footprint(masks.galactic_cut(nside, 12.7))
+    thresholds = statistics.Thresholds.uniform(-2, 2, 21)
+    return statistics.measure(gen.draw_batch(range(600)), footprint, thresholds, directions_nside=None).compute()
+
+
+def test_p_values_are_calibrated_for_si_observations(small_ensemble):
+    """Each of 200 SI maps against the other 599 (exchangeable, so p must be uniform)."""
+    p_nu, p_d, p_cal, p_fisher = [], [], [], []
+    for r in range(200):
+        obs = small_ensemble.isel(sim=r)
+        sims = small_ensemble.drop_isel(sim=r)
+        out = inference.infer(obs, sims, beta=False)
+        p_nu.append(out.alpha.sel(result="p").values)
+        p_d.append(float(out.D.sel(result="p")))
+        p_cal.append(float(out.alpha_calibrated_p))
+        p_fisher.append(float(out.alpha_fisher_p))
+    p_nu = np.array(p_nu)
+    per_threshold = [scipy.stats.kstest(p, "uniform").pvalue for p in p_nu.T]
+    assert min(per_threshold) > 0.01 / len(per_threshold)  # Bonferroni over thresholds
+    assert scipy.stats.kstest(p_d, "uniform").pvalue > 0.01
+    assert scipy.stats.kstest(p_cal, "uniform").pvalue > 0.01
+    # Fisher's p assumes independent thresholds; the calibrated one is closer to uniform, and the
+    # deviation reported from the simulations alone matches the one seen over repetitions
+    fisher_ks = scipy.stats.kstest(p_fisher, "uniform").statistic
+    assert scipy.stats.kstest(p_cal, "uniform").statistic < fisher_ks
+    assert abs(float(out.alpha_fisher_ks) - fisher_ks) < 0.1
+
+
+def test_planted_anisotropy_is_significant(si_measurements, si_generator, galactic_footprint):
+    sims = si_measurements[0]["cut"]
+    planted = generators.PlantedAnisotropy(si_generator.model_cl, si_generator.nside, strength=0.3, root_seed=5)
+    thresholds = statistics.Thresholds(tuple(sims.nu.values), sims.nu.attrs["dnu"])
+    obs = statistics.measure(planted.draw(0), galactic_footprint, thresholds, directions_nside=None)
+    out = inference.infer(obs, sims)
+    assert float(out.alpha_fisher_p) < 0.01
+    assert float(out.alpha_calibrated_p) < 0.01
+    assert float(out.D.sel(result="p")) < 0.01
+
+
+def test_beta_fit_recovers_parameters():
+    rng = np.random.default_rng(3)
+    values = rng.beta(175.0, 3.4, size=(4000, 2))
+    fit = inference.beta_fit(xr.DataArray(values, dims=("sim", "nu"), coords={"nu": [0.0, 1.0]}))
+    np.testing.assert_allclose(fit.beta_a, 175.0, rtol=0.1)
+    np.testing.assert_allclose(fit.beta_b, 3.4, rtol=0.1)
+    assert np.all(fit.beta_ks_p > 0.01)
+    wrong = inference.beta_fit(xr.DataArray(rng.uniform(0.9, 1.0, (4000, 1)), dims=("sim", "nu"), coords={"nu": [0.0]}))
+    assert float(wrong.beta_ks_p[0]) < 1e-3
+
+
+def test_reduction_is_lazy(small_ensemble):
+    def refuse(*args, **kwargs):
+        raise AssertionError("computed at graph construction")
+
+    sims = small_ensemble.chunk({"sim": 100})
+    obs = small_ensemble.isel(sim=0)
+    with dask.config.set(scheduler=refuse):
+        out = inference.infer(obs, sims, combine=False)
+    assert out.alpha.chunks is not None
+    eager = inference.infer(obs, small_ensemble, combine=False)
+    xr.testing.assert_identical(out.compute(), eager)
