@@ -3,6 +3,8 @@
 One fused pass over the unmasked pixels of a map accumulates, for every threshold bin, the
 contour Minkowski tensor W1 (METHOD.md §3) and, in the same pass, the D tensor
 M = Σ_p w_p g_p g_pᵀ (METHOD.md §5). A pixel touches only the threshold bins it falls in.
+The unmasked pixels are visited as runs of consecutive RING pixels: memory is read in order
+and the local frames come from the ring's θ and a rotation recurrence in φ, not from arrays.
 
 Tensor components, per threshold: ``[a, b, c] = [Σ W u_;φ², Σ W u_;θ², Σ W u_;θ u_;φ]`` with
 ``W = ΔΩ / (16π Δν |∇u|)``; W1 = [[a, −c], [−c, b]] in the (e_θ, e_φ) basis. D-tensor
@@ -20,91 +22,111 @@ D_COMPONENTS = ("xx", "yy", "zz", "xy", "xz", "yz")
 
 BAD_LIMIT = 1e30  # |value| at or above this (or NaN) is UNSEEN/invalid
 
+# Columns of the per-run geometry: cos θ, sin θ of the ring; cos φ, sin φ of the run's first
+# pixel; cos Δφ, sin Δφ of the ring's pixel spacing.
+RUN_GEOMETRY = ("cos_theta", "sin_theta", "cos_phi0", "sin_phi0", "cos_dphi", "sin_dphi")
+
 
 @numba.njit(nogil=True, cache=True)
-def masked_moments(u, u_theta, u_phi, pix):
-    """Mean and std (ddof 0, two passes in float64) of ``u[pix]``, and the number of NaN,
-    infinite or UNSEEN values among ``u, u_theta, u_phi`` at ``pix``."""
-    n = pix.size
+def masked_moments(u, u_theta, u_phi, runs):
+    """Mean and std (ddof 0, two passes in float64) of ``u`` over the pixel runs, and the number
+    of NaN, infinite or UNSEEN values among ``u, u_theta, u_phi`` there."""
+    n = 0
     s = 0.0
     nbad = 0
-    for k in range(n):
-        p = pix[k]
-        s += u[p]
-        if not (abs(u[p]) < BAD_LIMIT and abs(u_theta[p]) < BAD_LIMIT and abs(u_phi[p]) < BAD_LIMIT):
-            nbad += 1
+    for r in range(runs.shape[0]):
+        for p in range(runs[r, 0], runs[r, 1]):
+            s += u[p]
+            if not (abs(u[p]) < BAD_LIMIT and abs(u_theta[p]) < BAD_LIMIT and abs(u_phi[p]) < BAD_LIMIT):
+                nbad += 1
+        n += runs[r, 1] - runs[r, 0]
     mean = s / n
     s2 = 0.0
-    for k in range(n):
-        d = u[pix[k]] - mean
-        s2 += d * d
+    for r in range(runs.shape[0]):
+        for p in range(runs[r, 0], runs[r, 1]):
+            d = u[p] - mean
+            s2 += d * d
     return mean, np.sqrt(s2 / n), nbad
 
 
 @numba.njit(nogil=True, cache=True)
-def _first_bin(x, nu, half):
-    """Smallest i with ``x - nu[i] < half`` (nu increasing): the first bin that can hold x."""
-    lo, hi = 0, nu.size
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if x - nu[mid] < half:
-            hi = mid
-        else:
-            lo = mid + 1
-    return lo
+def _first_bin(x, nu, half, guess):
+    """Smallest i with ``x - nu[i] < half`` (nu increasing): the first bin that can hold x.
+    Starts from ``guess`` and walks (one step or none for evenly spaced thresholds)."""
+    i = min(max(guess, 0), nu.size)
+    while i > 0 and x - nu[i - 1] < half:
+        i -= 1
+    while i < nu.size and not (x - nu[i] < half):
+        i += 1
+    return i
 
 
 @numba.njit(nogil=True, cache=True)
-def fused_map_tensors(u, u_theta, u_phi, pix, nu, dnu, domega, e_theta, e_phi, weights, tensor, counts, dtensor):
+def fused_map_tensors(u, u_theta, u_phi, runs, geometry, weights, nu, dnu, domega, tensor, counts, dtensor):
     """Accumulate the CMT and D tensors of one map (outputs are zeroed first).
 
-    u, u_theta, u_phi: (npix,) field, ∂u/∂θ, (1/sinθ)∂u/∂φ; pix: (n,) unmasked pixel indices;
-    nu: (nnu,) increasing bin centres; dnu: bin width; domega: pixel solid angle (sr);
-    e_theta, e_phi: (n, 3) local frames of the unmasked pixels; weights: (n,) D weights.
+    u, u_theta, u_phi: (npix,) field, ∂u/∂θ, (1/sinθ)∂u/∂φ (RING); runs: (nrun, 2) [first,
+    stop) pixel ranges of the unmasked pixels, each within one ring; geometry: (nrun, 6)
+    :data:`RUN_GEOMETRY`; weights: (n,) D weights of the unmasked pixels in run order;
+    nu: (nnu,) increasing bin centres; dnu: bin width; domega: pixel solid angle (sr).
     Outputs: tensor (nnu, 3), counts (nnu,) pixels per bin, dtensor (6,).
     Returns the (mean, std) used to rescale the field and the count of invalid pixels; if that
     count is not 0 the outputs are not computed.
     """
-    mean, std, nbad = masked_moments(u, u_theta, u_phi, pix)
+    mean, std, nbad = masked_moments(u, u_theta, u_phi, runs)
     half = 0.5 * dnu
     norm = domega / (16.0 * np.pi * dnu)
     nnu = nu.size
+    inv_step = (nnu - 1) / (nu[-1] - nu[0]) if nnu > 1 else 0.0
+    start = nu[0] + half
     tensor[:] = 0.0
     counts[:] = 0
     dtensor[:] = 0.0
     if nbad > 0 or std == 0.0:
         return mean, std, nbad
-    for k in range(pix.size):
-        p = pix[k]
-        x = (u[p] - mean) / std
-        gt = u_theta[p] / std
-        gp = u_phi[p] / std
-        g2 = gt * gt + gp * gp
-        gx = gt * e_theta[k, 0] + gp * e_phi[k, 0]
-        gy = gt * e_theta[k, 1] + gp * e_phi[k, 1]
-        gz = gt * e_theta[k, 2] + gp * e_phi[k, 2]
-        w = weights[k]
-        dtensor[0] += w * gx * gx
-        dtensor[1] += w * gy * gy
-        dtensor[2] += w * gz * gz
-        dtensor[3] += w * gx * gy
-        dtensor[4] += w * gx * gz
-        dtensor[5] += w * gy * gz
-        if g2 == 0.0:
-            continue
-        wc = norm / np.sqrt(g2)
-        i = _first_bin(x, nu, half)
-        while i < nnu and x - nu[i] >= -half:
-            tensor[i, 0] += wc * gp * gp
-            tensor[i, 1] += wc * gt * gt
-            tensor[i, 2] += wc * gt * gp
-            counts[i] += 1
-            i += 1
+    inv_std = 1.0 / std
+    mxx = myy = mzz = mxy = mxz = myz = 0.0
+    k = 0
+    for r in range(runs.shape[0]):
+        ct, st = geometry[r, 0], geometry[r, 1]
+        cp, sp = geometry[r, 2], geometry[r, 3]
+        cd, sd = geometry[r, 4], geometry[r, 5]
+        for p in range(runs[r, 0], runs[r, 1]):
+            x = (u[p] - mean) * inv_std
+            gt = u_theta[p] * inv_std
+            gp = u_phi[p] * inv_std
+            # g = gt e_θ + gp e_φ, e_θ = (cosθ cosφ, cosθ sinφ, −sinθ), e_φ = (−sinφ, cosφ, 0)
+            gx = gt * ct * cp - gp * sp
+            gy = gt * ct * sp + gp * cp
+            gz = -gt * st
+            w = weights[k]
+            k += 1
+            mxx += w * gx * gx
+            myy += w * gy * gy
+            mzz += w * gz * gz
+            mxy += w * gx * gy
+            mxz += w * gx * gz
+            myz += w * gy * gz
+            cp, sp = cp * cd - sp * sd, sp * cd + cp * sd
+            g2 = gt * gt + gp * gp
+            if g2 == 0.0:
+                continue
+            wc = norm / np.sqrt(g2)
+            guess = min(max((x - start) * inv_step, -1.0), float(nnu))
+            i = _first_bin(x, nu, half, int(np.floor(guess)) + 1)
+            while i < nnu and x - nu[i] >= -half:
+                tensor[i, 0] += wc * gp * gp
+                tensor[i, 1] += wc * gt * gt
+                tensor[i, 2] += wc * gt * gp
+                counts[i] += 1
+                i += 1
+    dtensor[0], dtensor[1], dtensor[2] = mxx, myy, mzz
+    dtensor[3], dtensor[4], dtensor[5] = mxy, mxz, myz
     return mean, std, nbad
 
 
 @numba.njit(nogil=True, cache=True)
-def fused_batch_tensors(u, u_theta, u_phi, pix, nu, dnu, domega, e_theta, e_phi, weights):
+def fused_batch_tensors(u, u_theta, u_phi, runs, geometry, weights, nu, dnu, domega):
     """:func:`fused_map_tensors` over a batch of maps, each input ``(nsim, npix)``.
 
     Returns tensor (nsim, nnu, 3), counts (nsim, nnu), dtensor (nsim, 6) and moments
@@ -117,7 +139,7 @@ def fused_batch_tensors(u, u_theta, u_phi, pix, nu, dnu, domega, e_theta, e_phi,
     moments = np.empty((nsim, 3))
     for s in range(nsim):
         mean, std, nbad = fused_map_tensors(
-            u[s], u_theta[s], u_phi[s], pix, nu, dnu, domega, e_theta, e_phi, weights,
+            u[s], u_theta[s], u_phi[s], runs, geometry, weights, nu, dnu, domega,
             tensor[s], counts[s], dtensor[s],
         )
         moments[s, 0] = mean

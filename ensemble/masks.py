@@ -68,10 +68,26 @@ class Footprint:
         return 4 * np.pi / self.mask.size
 
     @cached_property
-    def frames(self) -> tuple[np.ndarray, np.ndarray]:
-        """``e_θ, e_φ`` of the unmasked pixels, each C-contiguous float64 ``(n, 3)``."""
-        e_theta, e_phi = sphere.local_frames(self.nside)
-        return np.ascontiguousarray(e_theta[self.pixels]), np.ascontiguousarray(e_phi[self.pixels])
+    def runs(self) -> tuple[np.ndarray, np.ndarray]:
+        """The unmasked pixels as runs of consecutive pixels within one ring: ``[first, stop)``
+        int64 ``(nrun, 2)`` and their geometry float64 ``(nrun, 6)``
+        (:data:`ensemble.kernels.RUN_GEOMETRY`)."""
+        info = sphere.ring_info(self.nside)
+        nphi = info["nphi"].astype(np.int64)
+        ringstart = info["ringstart"].astype(np.int64)
+        ring = np.repeat(np.arange(nphi.size), nphi)
+        mask = self.mask
+        first_of_ring = np.zeros(mask.size, bool)
+        first_of_ring[ringstart] = True
+        last_of_ring = np.roll(first_of_ring, -1)
+        starts = np.flatnonzero(mask & (first_of_ring | ~np.roll(mask, 1)))
+        stops = np.flatnonzero(mask & (last_of_ring | ~np.roll(mask, -1))) + 1
+        r = ring[starts]
+        dphi = 2 * np.pi / nphi[r]
+        phi = info["phi0"][r] + (starts - ringstart[r]) * dphi
+        theta = info["theta"][r]
+        geometry = np.stack([np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi), np.cos(dphi), np.sin(dphi)], -1)
+        return np.stack([starts, stops], -1), geometry
 
     @cached_property
     def weights(self) -> np.ndarray:

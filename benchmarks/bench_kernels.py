@@ -1,0 +1,159 @@
+"""Timing of the fused α/D kernel against a naive numpy implementation, the full ``measure``
+call and the transform, per Nside-128 map (lmax 383, 1° FWHM SI Gaussian maps, 33 thresholds
+ν ∈ [−2, 2]) on a 78% Galactic cut and on the full sky.
+
+Run: ``python benchmarks/bench_kernels.py [--repeats 7]`` (about 30 s on 2 cores). Prints the
+machine, the agreement of the naive implementation with the kernel, and a table of ms per map
+(median and min over the repeats) with the ratio naive/fused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+
+import numba
+import numpy as np
+
+from ensemble import kernels, sphere
+from ensemble.beams import gaussian_beam
+from ensemble.generators import GaussianSI, toy_spectrum
+from ensemble.masks import Footprint, galactic_cut
+from ensemble.statistics import Thresholds, kernel_arguments, measure
+
+NSIDE = 128
+LMAX = 383
+FWHM_ARCMIN = 60.0
+BATCH = 32
+TARGET_MS = 2.0
+TARGET_SPEEDUP = 20.0
+
+
+def naive_tensors(u, u_theta, u_phi, pix, nu, dnu, domega, e_theta, e_phi, weights):
+    """The straightforward numpy version of :func:`ensemble.kernels.fused_map_tensors` for one
+    map ``(npix,)`` each: one masked pass per threshold. Returns tensor (nnu, 3), counts (nnu,),
+    dtensor (6,)."""
+    x = u[pix].astype(np.float64)
+    mean, std = x.mean(), x.std()
+    x = (x - mean) / std
+    gt = u_theta[pix] / std
+    gp = u_phi[pix] / std
+    g = gt[:, None] * e_theta + gp[:, None] * e_phi
+    m = np.einsum("p,pi,pj->ij", weights, g, g)
+    dtensor = m[[0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]]
+    wc = domega / (16.0 * np.pi * dnu) / np.sqrt(gt**2 + gp**2)
+    half = 0.5 * dnu
+    tensor = np.empty((nu.size, 3))
+    counts = np.empty(nu.size, dtype=np.int64)
+    for i, level in enumerate(nu):
+        inbin = (x - level < half) & (x - level >= -half)
+        w, t, p = wc[inbin], gt[inbin], gp[inbin]
+        tensor[i] = (w * p * p).sum(), (w * t * t).sum(), (w * t * p).sum()
+        counts[i] = inbin.sum()
+    return tensor, counts, dtensor
+
+
+def naive_args(footprint, thresholds) -> tuple:
+    """The naive version's arguments after the three maps: pixel indices and frames as arrays."""
+    e_theta, e_phi = (frame[footprint.pixels] for frame in sphere.local_frames(footprint.nside))
+    return (footprint.pixels, thresholds.values, thresholds.dnu, footprint.pixel_area, e_theta, e_phi,
+            footprint.weights)
+
+
+def kernel_args(block, footprint, thresholds) -> tuple:
+    """Arguments of ``kernels.fused_batch_tensors`` exactly as ``statistics._block_tensors``
+    builds them from a block ``(nsim, 3, npix)``."""
+    return (block[:, 0], block[:, 1], block[:, 2], *kernel_arguments(footprint, thresholds))
+
+
+def timed(fn, repeats: int, per: int = 1) -> tuple[float, float]:
+    """Median and min wall time of ``fn()`` over ``repeats`` calls, in ms per ``per`` maps."""
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return 1e3 * float(np.median(times)) / per, 1e3 * min(times) / per
+
+
+def machine() -> str:
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return (f"cpus {os.cpu_count()} ({model}); python {platform.python_version()}, "
+            f"numpy {np.__version__}, numba {numba.__version__}")
+
+
+def check_agreement(maps, footprint, thresholds) -> float:
+    """Max relative difference (tensor and D tensor) between the naive version and the kernel
+    over the maps ``(nsim, 3, npix)``; raises if the bin counts differ or it exceeds 1e-10."""
+    tensor, counts, dtensor, _ = kernels.fused_batch_tensors(*kernel_args(maps, footprint, thresholds))
+    worst = 0.0
+    for s, single in enumerate(maps):
+        ref = naive_tensors(*single, *naive_args(footprint, thresholds))
+        if not np.array_equal(ref[1], counts[s]):
+            raise AssertionError(f"{footprint.name}: bin counts of sim {s} differ from the kernel's")
+        for mine, theirs in ((tensor[s], ref[0]), (dtensor[s], ref[2])):
+            worst = max(worst, float(np.max(np.abs(mine - theirs)) / np.max(np.abs(theirs))))
+    if worst > 1e-10:
+        raise AssertionError(f"{footprint.name}: naive and fused tensors differ by {worst:.2e} relative")
+    return worst
+
+
+def main(repeats: int) -> None:
+    print(f"machine: {machine()}; load average {os.getloadavg()[0]:.2f} (timings assume an idle machine)")
+    print(f"maps: Nside {NSIDE}, lmax {LMAX}, {FWHM_ARCMIN / 60:g} deg FWHM SI Gaussian (toy spectrum); "
+          f"33 thresholds in [-2, 2]; {repeats} repeats, ms per map (median / min)\n")
+    generator = GaussianSI(toy_spectrum(LMAX), NSIDE, root_seed=1, bl=gaussian_beam(FWHM_ARCMIN, LMAX), lmax=LMAX)
+    maps64 = generator.draw_batch(range(BATCH))
+    maps = {"float64": maps64, "float32": maps64.astype(np.float32)}
+    thresholds = Thresholds.uniform(-2, 2, 33)
+    footprints = [Footprint(galactic_cut(NSIDE, 12.7), name="galactic-cut-12.7"), Footprint.full_sky(NSIDE)]
+
+    rows = []
+    for footprint in footprints:
+        label = f"{footprint.name} (fsky {footprint.fsky:.2f})"
+        for dtype, block in maps.items():
+            diff = check_agreement(block[:4], footprint, thresholds)
+            print(f"naive vs fused, {label}, {dtype}: max relative difference {diff:.1e} (bin counts equal)")
+            kernels.fused_batch_tensors(*kernel_args(block[:1], footprint, thresholds))  # JIT warm-up
+            fused = {}
+            for n in (1, BATCH):
+                args = kernel_args(block[:n], footprint, thresholds)
+                fused[n] = timed(lambda: kernels.fused_batch_tensors(*args), repeats, n)
+            single_args = (*block[0], *naive_args(footprint, thresholds))
+            naive = timed(lambda: naive_tensors(*single_args), repeats)
+            measure(block[:1], footprint, thresholds)
+            full = timed(lambda: measure(block, footprint, thresholds), repeats, BATCH)
+            for name, n, (med, low) in (("fused kernel", 1, fused[1]), ("fused kernel", BATCH, fused[BATCH]),
+                                        ("measure (xarray)", BATCH, full), ("naive numpy", 1, naive)):
+                rows.append((name, label, dtype, n, med, low, naive[0] / med))
+
+    alm = generator.alm(0)
+    synth = timed(lambda: sphere.synthesis_with_derivatives(alm, NSIDE, nthreads=1), repeats)
+    rows.append(("synthesis_with_derivatives", "full sky", "float64", 1, *synth, None))
+
+    header = f"{'step':<28}{'footprint':<30}{'dtype':<9}{'batch':>6}{'median':>10}{'min':>10}{'naive/this':>12}"
+    print("\n" + header + "\n" + "-" * len(header))
+    for name, label, dtype, n, med, low, ratio in rows:
+        speedup = "" if ratio is None else f"{ratio:.1f}x"
+        print(f"{name:<28}{label:<30}{dtype:<9}{n:>6}{med:>10.3f}{low:>10.3f}{speedup:>12}")
+
+    kernel_rows = [r for r in rows if r[0] == "fused kernel"]
+    worst_ms = max(r[4] for r in kernel_rows)
+    worst_speedup = min(r[6] for r in kernel_rows)
+    print(f"\ntarget fused kernel <= {TARGET_MS:g} ms per map: worst median {worst_ms:.2f} ms -> "
+          f"{'met' if worst_ms <= TARGET_MS else 'MISSED'}")
+    print(f"target fused kernel >= {TARGET_SPEEDUP:g}x faster than naive numpy: worst {worst_speedup:.1f}x -> "
+          f"{'met' if worst_speedup >= TARGET_SPEEDUP else 'MISSED'}")
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--repeats", type=int, default=7, help="timed calls per measurement (default 7)")
+    main(parser.parse_args().repeats)

@@ -1,0 +1,70 @@
+"""Figures of the paper from inference and measurement Datasets (matplotlib, Agg backend)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import scipy.stats  # noqa: E402
+import xarray as xr  # noqa: E402
+
+
+def alpha_figure(result: xr.Dataset, ax=None, label: str = "data"):
+    """α of the observed map (points) against the simulations' median and 68% limits (crosses)."""
+    ax = ax or plt.subplots(figsize=(6, 4))[1]
+    a = result.alpha
+    nu = a.nu.values
+    med, low, high = (a.sel(result=k).values for k in ("median", "low", "high"))
+    ax.errorbar(nu, med, yerr=[med - low, high - med], fmt="x", color="tab:blue", capsize=2,
+                label=f"simulations: median, 68% ({int(result.nsim)})")
+    ax.plot(nu, a.sel(result="value"), "o", color="k", ms=4, label=label)
+    ax.set_xlabel(r"$\nu$")
+    ax.set_ylabel(r"$\alpha$")
+    title = []
+    if "alpha_fisher_p" in result:
+        title.append(f"Fisher p = {float(result.alpha_fisher_p):.3g}")
+    if "alpha_calibrated_p" in result:
+        title.append(f"calibrated p = {float(result.alpha_calibrated_p):.3g}")
+    ax.set_title(", ".join(title), fontsize=9)
+    ax.legend(fontsize=8)
+    return ax
+
+
+def d_figure(result: xr.Dataset, sims: xr.Dataset, ax=None, label: str = "data"):
+    """Histogram of D over the simulations with the observed D as a dashed line."""
+    ax = ax or plt.subplots(figsize=(6, 4))[1]
+    ax.hist(np.asarray(sims.D.values), bins=30, color="tab:blue", alpha=0.7, label="simulations")
+    ax.axvline(float(result.D.sel(result="value")), color="k", ls="--",
+               label=f"{label}: D = {float(result.D.sel(result='value')):.3f}, p = {float(result.D.sel(result='p')):.3g}")
+    ax.set_xlabel(r"$\mathcal{D}$")
+    ax.set_ylabel("simulations")
+    ax.legend(fontsize=8)
+    return ax
+
+
+def alpha_distribution_figure(sims: xr.Dataset, nu: float = 0.0, ax=None):
+    """Histogram of α at threshold ``nu`` over the simulations with the fitted Beta density."""
+    ax = ax or plt.subplots(figsize=(6, 4))[1]
+    values = np.asarray(sims.alpha.sel(nu=nu, method="nearest").values)
+    a, b, _, _ = scipy.stats.beta.fit(values, floc=0.0, fscale=1.0)
+    ax.hist(values, bins=40, density=True, color="tab:blue", alpha=0.7, label=f"{values.size} simulations")
+    x = np.linspace(values.min(), values.max(), 300)
+    ax.plot(x, scipy.stats.beta.pdf(x, a, b), "k", label=f"Beta(a={a:.1f}, b={b:.2f})")
+    ax.set_xlabel(rf"$\alpha(\nu={float(sims.nu.sel(nu=nu, method='nearest')):.2f})$")
+    ax.legend(fontsize=8)
+    return ax
+
+
+def save(ax, path: str | Path) -> Path:
+    """Write the figure holding ``ax`` to ``path`` (PNG or PDF) and close it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig = ax.figure
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
