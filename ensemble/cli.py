@@ -9,25 +9,40 @@ import numpy as np
 
 
 def _demo(args) -> int:
-    from . import beams, generators, masks, statistics
+    from . import beams, generators, inference, masks, spectra, statistics
 
     nside, lmax = args.nside, 3 * args.nside - 1
-    cl = generators.toy_spectrum(lmax)
-    bl = beams.gaussian_beam(args.fwhm_arcmin, lmax)
+    cl = spectra.planck2018_lcdm("EE", lmax)
+    bl = beams.gaussian_beam(args.fwhm_arcmin, lmax, spin=2)
     footprint = masks.Footprint(masks.galactic_cut(nside, args.galactic_cut), name=f"|b|>{args.galactic_cut:g}")
     thresholds = statistics.Thresholds.uniform(-2, 2, args.thresholds)
-    fields = {
-        "SI Gaussian": generators.GaussianSI(cl, nside, root_seed=args.seed, bl=bl),
-        "planted anisotropy": generators.PlantedAnisotropy(cl, nside, args.strength, root_seed=args.seed, bl=bl),
+    ensemble = generators.GaussianSI(cl, nside, root_seed=args.seed, bl=bl)
+    maps = {
+        "SI map": generators.GaussianSI(cl, nside, root_seed=args.seed + 1, bl=bl),
+        "planted": generators.PlantedAnisotropy(cl, nside, args.strength, root_seed=args.seed + 1, bl=bl),
     }
-    print(f"Nside {nside}, lmax {lmax}, {args.fwhm_arcmin:g}' FWHM, mask {footprint.name} "
-          f"(f_sky {footprint.fsky:.3f}), {len(thresholds.nu)} thresholds, dnu {thresholds.dnu:g}")
-    results = {name: statistics.measure(gen.draw(0), footprint, thresholds) for name, gen in fields.items()}
-    print(f"{'nu':>6} " + " ".join(f"{name:>20}" for name in results))
+    print(f"Planck 2018 LCDM EE, Nside {nside}, lmax {lmax}, {args.fwhm_arcmin:g}' FWHM, mask {footprint.name} "
+          f"(f_sky {footprint.fsky:.3f}), {len(thresholds.nu)} thresholds (dnu {thresholds.dnu:g}), "
+          f"{args.nsims} SI simulations")
+    sims = statistics.measure(ensemble.draw_batch(range(args.nsims)), footprint, thresholds, directions_nside=None)
+    results = {}
+    for name, gen in maps.items():
+        observed = statistics.measure(gen.draw(0), footprint, thresholds, directions_nside=None)
+        results[name] = inference.infer(observed, sims, beta=False)
+    sim_alpha = next(iter(results.values())).alpha
+    print(f"{'nu':>6} {'sims: median':>13} {'68% limits':>17} " + " ".join(f"{n:>10}" for n in results))
     for k, nu in enumerate(thresholds.nu):
-        print(f"{nu:6.3f} " + " ".join(f"{float(ds.alpha[k]):20.4f}" for ds in results.values()))
-    print("alpha(mean over nu) " + " ".join(f"{float(ds.alpha.mean()):20.4f}" for ds in results.values()))
-    print(f"{'D':>19} " + " ".join(f"{float(ds.D):20.4f}" for ds in results.values()))
+        med, low, high = (float(sim_alpha.sel(result=r)[k]) for r in ("median", "low", "high"))
+        row = " ".join(f"{float(r.alpha.sel(result='value')[k]):10.4f}" for r in results.values())
+        print(f"{nu:6.3f} {med:13.4f}   [{low:.4f}, {high:.4f}] {row}")
+    for label, pick in [
+        ("alpha Fisher p", lambda r: float(r.alpha_fisher_p)),
+        ("alpha calibrated p", lambda r: float(r.alpha_calibrated_p)),
+        ("D", lambda r: float(r.D.sel(result="value"))),
+        ("D p", lambda r: float(r.D.sel(result="p"))),
+    ]:
+        print(f"{label:>39} " + " ".join(f"{pick(r):10.4g}" for r in results.values()))
+    print(f"{'D of the simulations: median':>39} {float(sims.D.median()):10.4f}")
     return 0
 
 
@@ -131,12 +146,13 @@ def _add_run_options(parser: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ensemble", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser("demo", help="measure alpha and D on a synthetic SI map and a planted anisotropic map")
+    demo = sub.add_parser("demo", help="alpha and D of a synthetic SI map and of a planted anisotropic map against SI simulations")
     demo.add_argument("--nside", type=int, default=128)
     demo.add_argument("--fwhm-arcmin", type=float, default=60.0)
     demo.add_argument("--galactic-cut", type=float, default=12.7, help="|b| cut in degrees (12.7: f_sky 0.78)")
     demo.add_argument("--thresholds", type=int, default=33)
     demo.add_argument("--strength", type=float, default=1.0, help="planted anisotropy strength")
+    demo.add_argument("--nsims", type=int, default=200, help="SI simulations to compare with")
     demo.add_argument("--seed", type=int, default=2026)
     demo.set_defaults(func=_demo)
     simulate = sub.add_parser("simulate", help="build, append to or resume a map store")

@@ -53,6 +53,14 @@ def _jobqueue_cluster(config: ComputeConfig):
     return cls(**config.jobqueue.options)
 
 
+def share(obj, client=None):
+    """``obj`` as an argument of many tasks, sent once: a scattered future on a cluster, a
+    delayed constant on threads."""
+    if client is None:
+        return dask.delayed(obj, pure=True)
+    return client.scatter(obj, broadcast=True, hash=False)
+
+
 def run(tasks: Sequence, client=None, *, num_threads: int | None = None, progress: bool = True) -> list:
     """Compute independent ``dask.delayed`` tasks (each writes its own output and returns
     something small); memory is bounded by the tasks in flight, not their number."""

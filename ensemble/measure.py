@@ -101,7 +101,7 @@ def measure_ensemble(source, results, footprint, thresholds, *, group: str = "de
         maps, obs_attrs = observed
         ds = statistics.measure(maps, footprint, thresholds, directions_nside=directions_nside)
         store.write_observed_results(results, group, ds.assign_attrs({**attrs, **obs_attrs}))
-    shared = dask.delayed(footprint, pure=True), dask.delayed(thresholds, pure=True), dask.delayed(source, pure=True)
-    tasks = [dask.delayed(_measure_chunk, pure=False)(shared[2], results, group, lo, hi, shared[0], shared[1],
-                                                      directions_nside) for lo, hi in pending]
+    src, fp = compute.share(source, client), compute.share(footprint, client)
+    tasks = [dask.delayed(_measure_chunk, pure=False)(src, results, group, lo, hi, fp, thresholds, directions_nside)
+             for lo, hi in pending]
     return compute.run(tasks, client, num_threads=num_threads, progress=progress)

@@ -45,7 +45,7 @@ class PixelNoise(MapGenerator):
                  nside_noise: int | None = None):
         self.nside = int(nside)
         self.nside_noise = int(nside_noise if nside_noise is not None else nside)
-        sphere.npix_to_nside(sphere.nside_to_npix(self.nside_noise))
+        sphere.npix_to_nside(sphere.nside_to_npix(self.nside_noise))  # ValueError unless a power of 2
         if not (np.isfinite(rms_uK) and rms_uK >= 0):
             raise ValueError(f"{type(self).__name__}: rms_uK must be finite and >= 0, got {rms_uK!r}")
         self.rms_uK = float(rms_uK)
@@ -112,6 +112,9 @@ class AnisotropicWhiteNoise(WhiteNoise):
     ecliptic poles: hits ∝ 1/cos β (β ecliptic latitude), capped at ``hits_cap`` times the
     ecliptic-plane value (deep fields at the poles). The maps are Galactic. σ_p is normalised
     so that the sky-averaged variance is rms_uK² (:attr:`noise_cl` stays rms² Ω_pix).
+
+    An inhomogeneous variance alone is directional for D: noise-only maps at the default cap
+    have median D = 1.21 full sky, 1.24 on the 78% Galactic cut (Nside 64 and 128, 1° beam).
     """
 
     def __init__(self, nside: int, rms_uK: float, fwhm_arcmin: float = 60.0, root_seed: int = 0,
@@ -148,9 +151,12 @@ class StripedNoise(WhiteNoise):
     meridians, the gradients point along ecliptic longitude and noise-only maps are
     directional (D ≫ 1).
 
-    Measured at the defaults (stripe_rms_uK = 0.5·rms_uK, slope 1, n_rings = 4·nside_noise,
-    1° beam), Nside 64, 20 sims: median D = 1.36 full sky and 1.38 on the 78% Galactic cut
-    (SI Gaussian: 1.03 and 1.04).
+    Strength: ``stripe_rms_uK`` (default 0.5·rms_uK). The white part's smoothed rms falls as
+    1/nside_noise while the mostly large-scale stripes do not, so at a fixed ratio D grows
+    with resolution. Measured, 20 sims, 1° beam, slope 1, n_rings = 4·nside_noise, median D
+    (full sky / 78% Galactic cut): defaults at Nside 128: 1.34 / 1.33, at Nside 64:
+    1.16 / 1.15; stripe_rms_uK = 0.7·rms_uK at Nside 64: 1.28 / 1.27 (SI ΛCDM: 1.02 / 1.02
+    at Nside 128, 1.02 / 1.03 at 64; scatter 0.01).
     """
 
     def __init__(self, nside: int, rms_uK: float, fwhm_arcmin: float = 60.0, root_seed: int = 0,

@@ -1,0 +1,208 @@
+"""Small synthetic files in the layouts of the Planck PR3 products (PLANCK_FORMATS.md).
+
+:func:`write_lookalikes` writes, into one directory, at a small Nside (K_CMB, float32)::
+
+    COM_CMB_IQU-{pipeline}_{nside:04d}_R3.00_full.fits  HDU0 empty; HDU1 'COMP-MAP' NESTED, 10 columns
+        I_STOKES Q_STOKES U_STOKES TMASK PMASK I_STOKES_INP Q_STOKES_INP U_STOKES_INP TMASKINP PMASKINP;
+        HDU2 'BEAMTF': INT_BEAM, POL_BEAM for l = 0..min(4·Nside, 4096) (no pixel window)
+    COM_CMB_IQU-{pipeline}_{nside:04d}_R3.00_hm{1,2}.fits  I_STOKES Q_STOKES U_STOKES only, no beam HDU
+    dx12_v3_{pipeline}_cmb_mc_{k:05d}_raw.fits         I_STOKES Q_STOKES U_STOKES, NESTED
+    dx12_v3_{pipeline}_noise_mc_{k:05d}_raw.fits       same layout
+    COM_Mask_CMB-common-Mask-Pol_{nside:04d}_R3.00.fits  one float32 column PMASK (0/1), NESTED
+    COM_SimMap_thermaldust-ffp10-skyinbands-353_{nside:04d}_R3.00_full.fits
+        TEMPERATURE Q_POLARISATION U_POLARISATION, RING
+
+Map table headers: PIXTYPE, ORDERING, INDXSCHM, NSIDE, COORDSYS='GALACTIC', POLCCONV='COSMO',
+FIRSTPIX, LASTPIX, BAD_DATA, TUNITn. The sky: Gaussian I (TT), E (EE) and B (BB) of the Planck
+2018 ΛCDM spectra (TE ignored; :func:`ensemble.generators.toy_spectrum` if the spectrum module
+is missing) times a ``fwhm_arcmin`` spin-2 Gaussian beam and the pixel window, so that the
+preparation's deconvolution is exact; white noise of ``noise_uk_arcmin``. CMB simulation k is
+one sky for every pipeline; observed sky, noises and the mask are seeded separately
+(``default_rng([seed, stream, …])``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import ducc0
+import numpy as np
+
+from . import sphere
+from .beams import gaussian_beam
+from .generators import gaussian_alm, toy_spectrum
+from .readers import CMB_PATTERN, NOISE_PATTERN, ring_to_nest
+
+__all__ = ["COMP_MAP_COLUMNS", "write_healpix_table", "write_component_map", "sky_iqu", "white_noise",
+           "lookalike_mask", "sky_spectra", "write_lookalikes", "component_map_name", "MASK_NAME", "DUST_NAME"]
+
+COMP_MAP_COLUMNS = ("I_STOKES", "Q_STOKES", "U_STOKES", "TMASK", "PMASK",
+                    "I_STOKES_INP", "Q_STOKES_INP", "U_STOKES_INP", "TMASKINP", "PMASKINP")
+PIPELINES = ("smica", "nilc", "sevem", "commander")
+MASK_NAME = "COM_Mask_CMB-common-Mask-Pol_{nside:04d}_R3.00.fits"
+DUST_NAME = "COM_SimMap_thermaldust-ffp10-skyinbands-353_{nside:04d}_R3.00_full.fits"
+_BAD_DATA = -1.6375e30
+
+
+def component_map_name(pipeline: str, nside: int, split: str = "full", release: str = "R3.00") -> str:
+    return f"COM_CMB_IQU-{pipeline}_{nside:04d}_{release}_{split}.fits"
+
+
+def write_healpix_table(path, columns: dict, *, ordering: str = "NESTED", units="K_CMB",
+                        extname: str = "COMP-MAP", polcconv: str | None = "COSMO", header: dict | None = None,
+                        beam: tuple[np.ndarray, np.ndarray] | None = None, dtype=np.float32) -> Path:
+    """Write RING maps ``{name: (npix,)}`` as a HEALPix binary table (one pixel per row).
+
+    ordering: the ORDERING keyword; the data are reordered to NESTED when it is ``'NESTED'`` and
+    written as given otherwise. units: one TUNIT for all columns, a list, or None (no TUNIT).
+    polcconv: None omits the keyword. header: extra/overriding keywords (None values delete).
+    beam: ``(INT_BEAM, POL_BEAM)`` written as HDU 2 ``BEAMTF``.
+    """
+    from astropy.io import fits
+
+    names = list(columns)
+    data = np.stack([np.asarray(columns[n], dtype=np.float64) for n in names])
+    npix = data.shape[-1]
+    if ordering == "NESTED":
+        data = ring_to_nest(data)
+    units = [units] * len(names) if units is None or isinstance(units, str) else list(units)
+    cols = [fits.Column(name=n, format="E" if np.dtype(dtype) == np.float32 else "D", unit=unit,
+                        array=data[k].astype(dtype)) for k, (n, unit) in enumerate(zip(names, units))]
+    table = fits.BinTableHDU.from_columns(cols, name=extname)
+    keys = {"PIXTYPE": "HEALPIX", "ORDERING": ordering, "INDXSCHM": "IMPLICIT",
+            "NSIDE": sphere.npix_to_nside(npix), "COORDSYS": "GALACTIC", "POLCCONV": polcconv,
+            "FIRSTPIX": 0, "LASTPIX": npix - 1, "BAD_DATA": _BAD_DATA, **(header or {})}
+    for key, value in keys.items():
+        if value is not None:
+            table.header[key] = value
+        elif key in table.header:
+            del table.header[key]
+    hdus = [fits.PrimaryHDU(), table]
+    if beam is not None:
+        hdus.append(fits.BinTableHDU.from_columns(
+            [fits.Column(name="INT_BEAM", format="D", array=np.asarray(beam[0], dtype=np.float64)),
+             fits.Column(name="POL_BEAM", format="D", array=np.asarray(beam[1], dtype=np.float64))], name="BEAMTF"))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fits.HDUList(hdus).writeto(path, overwrite=True)
+    return path
+
+
+def sky_spectra(lmax: int) -> dict[str, np.ndarray]:
+    """C_l in μK² for TT, EE, BB (Planck 2018 ΛCDM, else scaled toy spectra)."""
+    try:
+        from .spectra import planck2018_lcdm
+    except ImportError:
+        toy = toy_spectrum(lmax)
+        return {"TT": 1e5 * toy, "EE": 1e3 * toy, "BB": 10 * toy}
+    return {c: planck2018_lcdm(c, lmax) for c in ("TT", "EE", "BB")}
+
+
+def sky_iqu(nside: int, rng: np.random.Generator, *, fwhm_arcmin: float = 5.0, pixwin: bool = True) -> np.ndarray:
+    """A Gaussian CMB sky I, Q, U ``(3, npix)`` RING in μK: alms up to min(3·Nside − 1, 2500)
+    drawn T, E, B in that order from ``rng``, times the beam (spin 0 for T, spin 2 for E, B) and
+    the pixel window."""
+    lmax = min(3 * nside - 1, 2500)
+    cl = sky_spectra(lmax)
+    alm = {c: gaussian_alm(cl[c], rng) for c in ("TT", "EE", "BB")}
+    bt, bp = gaussian_beam(fwhm_arcmin, lmax, 0), gaussian_beam(fwhm_arcmin, lmax, 2)
+    if pixwin:
+        from .pixwin import pixel_window
+
+        wt, wp = pixel_window(nside, lmax, pol=True)
+        bt, bp = bt * wt, bp * wp
+    t = sphere.synthesis(sphere.almxfl(alm["TT"], bt), nside)
+    qu = sphere.synthesis(np.stack([sphere.almxfl(alm["EE"], bp), sphere.almxfl(alm["BB"], bp)]), nside, spin=2)
+    return np.concatenate([t[None], qu])
+
+
+def white_noise(nside: int, rng: np.random.Generator, noise_uk_arcmin: float, nmaps: int = 3) -> np.ndarray:
+    """White noise ``(nmaps, npix)`` in μK with ``noise_uk_arcmin`` μK·arcmin (per Stokes map)."""
+    pixel_arcmin = np.degrees(np.sqrt(4 * np.pi / sphere.nside_to_npix(nside))) * 60
+    return rng.standard_normal((nmaps, sphere.nside_to_npix(nside))) * (noise_uk_arcmin / pixel_arcmin)
+
+
+def lookalike_mask(nside: int, rng: np.random.Generator, latitude_deg: float = 12.0, nholes: int = 30,
+                   hole_deg: float = 2.0) -> np.ndarray:
+    """A 0/1 RING mask ``(npix,)``: |b| > latitude_deg minus ``nholes`` random discs ("sources")."""
+    from .masks import galactic_cut
+
+    mask = galactic_cut(nside, latitude_deg).astype(np.float64)
+    base = ducc0.healpix.Healpix_Base(nside, "RING")
+    z = rng.uniform(-1, 1, nholes)
+    phi = rng.uniform(0, 2 * np.pi, nholes)
+    for zi, p in zip(z, phi):
+        ranges = base.query_disc(np.array([np.arccos(zi), p]), np.radians(hole_deg))
+        for lo, hi in ranges:
+            mask[lo:hi] = 0.0
+    return mask
+
+
+def write_component_map(path, iqu: np.ndarray, *, mask: np.ndarray, fwhm_arcmin: float = 5.0,
+                        split: bool = False, **kwargs) -> Path:
+    """A COMP-MAP file from RING μK maps ``iqu (3, npix)`` (written in K_CMB) and a 0/1 ``mask``;
+    ``split``: the 3-column half-mission layout without beam HDU. ``kwargs`` go to
+    :func:`write_healpix_table` (e.g. ``ordering``, ``polcconv``, ``header``)."""
+    k = np.asarray(iqu) * 1e-6
+    if split:
+        return write_healpix_table(path, dict(zip(COMP_MAP_COLUMNS[:3], k)), **kwargs)
+    nside = sphere.npix_to_nside(k.shape[-1])
+    lbeam = min(4 * nside, 4096)
+    cols = dict(zip(COMP_MAP_COLUMNS, [*k, mask, mask, *k, mask, mask]))
+    units = ["K_CMB"] * 3 + [""] * 2 + ["K_CMB"] * 3 + [""] * 2
+    kwargs.setdefault("beam", (gaussian_beam(fwhm_arcmin, lbeam, 0), gaussian_beam(fwhm_arcmin, lbeam, 2)))
+    kwargs.setdefault("units", units)
+    return write_healpix_table(path, cols, **kwargs)
+
+
+def write_lookalikes(outdir, nside: int = 256, nsims: int = 4, seed: int = 0, *, nnoise: int | None = None,
+                     pipelines=PIPELINES, fwhm_arcmin: float = 5.0, noise_uk_arcmin: float = 40.0,
+                     missing_cmb=(), splits: bool = True) -> dict[str, list[Path]]:
+    """Write the look-alike files (layout in the module docstring) into ``outdir``.
+
+    nsims: CMB simulations 0..nsims−1 except ``missing_cmb`` (as FFP10's 00970); nnoise: noise
+    simulations (default nsims); returns ``{kind: [paths]}`` for kinds ``maps``, ``cmb``,
+    ``noise``, ``mask``, ``dust``.
+    """
+    outdir = Path(outdir)
+    nnoise = nsims if nnoise is None else nnoise
+    written: dict[str, list[Path]] = {k: [] for k in ("maps", "cmb", "noise", "mask", "dust")}
+    mask = lookalike_mask(nside, np.random.default_rng([seed, 4]))
+    written["mask"].append(write_healpix_table(outdir / MASK_NAME.format(nside=nside), {"PMASK": mask},
+                                               units=None, extname="xtension", polcconv=None))
+    sky = sky_iqu(nside, np.random.default_rng([seed, 0]), fwhm_arcmin=fwhm_arcmin)
+    cmb = {k: sky_iqu(nside, np.random.default_rng([seed, 1, k]), fwhm_arcmin=fwhm_arcmin)
+           for k in range(nsims) if k not in set(missing_cmb)}
+    for p, pipeline in enumerate(pipelines):
+        halves = [white_noise(nside, np.random.default_rng([seed, 3, p, h]), noise_uk_arcmin * np.sqrt(2))
+                  for h in (0, 1)]
+        full = sky + 0.5 * (halves[0] + halves[1])
+        written["maps"].append(write_component_map(outdir / component_map_name(pipeline, nside), full, mask=mask,
+                                                   fwhm_arcmin=fwhm_arcmin))
+        for h, half in enumerate(halves if splits else []):
+            written["maps"].append(write_component_map(outdir / component_map_name(pipeline, nside, f"hm{h + 1}"),
+                                                       sky + half, mask=mask, split=True))
+        for k, iqu in cmb.items():
+            path = outdir / CMB_PATTERN.format(method=pipeline, k=k)
+            written["cmb"].append(write_healpix_table(path, dict(zip(COMP_MAP_COLUMNS[:3], iqu * 1e-6)),
+                                                      extname="xtension"))
+        for k in range(nnoise):
+            noise = white_noise(nside, np.random.default_rng([seed, 2, p, k]), noise_uk_arcmin)
+            path = outdir / NOISE_PATTERN.format(method=pipeline, k=k)
+            written["noise"].append(write_healpix_table(path, dict(zip(COMP_MAP_COLUMNS[:3], noise * 1e-6)),
+                                                        extname="xtension"))
+    written["dust"].append(_write_dust(outdir / DUST_NAME.format(nside=nside), nside, np.random.default_rng([seed, 5])))
+    return written
+
+
+def _write_dust(path: Path, nside: int, rng: np.random.Generator) -> Path:
+    """Toy 353 GHz dust: a red Gaussian Q/U (C_l ∝ l^−2.4) modulated by 1/(|sin b| + 0.05)."""
+    lmax = 3 * nside - 1
+    ell = np.arange(lmax + 1, dtype=np.float64)
+    cl = np.where(ell >= 2, (np.maximum(ell, 1) / 80.0) ** -2.4, 0.0) * 1e4
+    eb = np.stack([gaussian_alm(cl, rng), gaussian_alm(0.5 * cl, rng)])
+    t = sphere.synthesis(gaussian_alm(10 * cl, rng), nside)
+    qu = sphere.synthesis(eb, nside, spin=2)
+    profile = 1.0 / (np.abs(sphere.pixel_vectors(nside)[:, 2]) + 0.05)
+    cols = {"TEMPERATURE": t * profile, "Q_POLARISATION": qu[0] * profile, "U_POLARISATION": qu[1] * profile}
+    return write_healpix_table(path, {k: v * 1e-6 for k, v in cols.items()}, ordering="RING", extname="xtension")

@@ -1,0 +1,92 @@
+"""Schedulers, run configurations and the simulate / measure commands."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from ensemble import cli, compute, config, measure, store
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+RUN = {
+    "generator": {"kind": "planted", "nside": 16, "fwhm_arcmin": 60.0, "root_seed": 3, "params": {"strength": 0.5}},
+    "simulate": {"store": "maps.zarr", "sims": {"start": 0, "stop": 24}, "chunk_size": 8,
+                 "observed": {"root_seed": 99, "sim": 4}},
+    "measure": {"results": "results.zarr", "thresholds": {"start": -1.5, "stop": 1.5, "num": 7},
+                "mask": {"kind": "galactic-cut", "latitude_deg": 20.0}, "directions_nside": 2},
+}
+
+
+def write(tmp_path, data, name="run.yaml"):
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+@pytest.mark.parametrize("name", ["laptop.yaml", "cluster.yaml"])
+def test_example_configs_validate(name):
+    cfg = config.load_config(CONFIGS / name)
+    assert cfg.generator.nside in (64, 128) and cfg.measure is not None
+
+
+@pytest.mark.parametrize("data, field", [
+    ({"generator": {"nside": 48}}, "generator"),
+    ({"generator": {"kind": "no-such"}}, "generator"),
+    ({"simulate": {"store": "x.zarr", "sims": {"start": 5, "stop": 5}}}, "simulate.sims"),
+    ({"compute": {"scheduler": "gpu"}}, "compute"),
+    ({"measure": {"results": "r.zarr", "thresholds": {"num": 0}}}, "measure.thresholds.num"),
+    ({"generator": {"nside": 16, "beam": 5}}, "generator.beam"),
+])
+def test_invalid_configs_name_the_field(tmp_path, data, field):
+    with pytest.raises(ValueError, match=rf"config .*run.yaml: invalid\n  {field}"):
+        config.load_config(write(tmp_path, data))
+
+
+def test_threads_and_jobqueue_without_the_package(monkeypatch):
+    with compute.scheduler("threads") as client:
+        assert client is None
+    monkeypatch.setitem(sys.modules, "dask_jobqueue", None)  # as if it were not installed
+    cfg = config.ComputeConfig(scheduler="jobqueue", jobqueue={"cluster": "SLURMCluster"})
+    with pytest.raises(RuntimeError, match="dask-jobqueue"):
+        with compute.scheduler(cfg):
+            pass
+
+
+def test_cli_simulate_measure_and_address(tmp_path, monkeypatch):
+    from distributed import LocalCluster
+
+    monkeypatch.chdir(tmp_path)
+    path = write(tmp_path, RUN)
+    assert cli.main(["simulate", str(path), "--quiet"]) == 0
+    cfg = config.load_config(path)
+    ds = store.open_map_store("maps.zarr", cfg.generator.expect())
+    gen = config.build_generator(cfg.generator)
+    np.testing.assert_array_equal(ds.maps.sel(sim=17).values, gen.draw(17).astype(np.float32))
+    assert ds.attrs["anisotropy_strength"] == 0.5 and ds.observed.attrs["root_seed"] == 99
+    with LocalCluster(processes=True, n_workers=2, threads_per_worker=1, dashboard_address=None) as cluster:
+        assert cli.main(["measure", str(path), "--quiet", "--scheduler", cluster.scheduler_address,
+                         "--chunk-size", "5"]) == 0
+    got = store.open_results("results.zarr")
+    assert got.alpha.data.chunksize[0] == 5 and got.attrs["mask"] == "|b|>20"
+    # streamed on threads into another group gives the same numbers
+    streamed = {**RUN, "measure": {**RUN["measure"], "source": "stream", "group": "streamed"}}
+    assert cli.main(["measure", str(write(tmp_path, streamed, "stream.yaml")), "--quiet"]) == 0
+    again = store.open_results("results.zarr", "streamed")
+    for name in ("alpha", "D", "f"):
+        np.testing.assert_array_equal(got[name].values, again[name].values)
+    np.testing.assert_array_equal(store.open_results("results.zarr", part="observed").D.values,
+                                  store.open_results("results.zarr", "streamed", part="observed").D.values)
+
+
+def test_cli_reports_mismatch(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["simulate", str(write(tmp_path, RUN)), "--quiet"]) == 0
+    other = {**RUN, "generator": {**RUN["generator"], "fwhm_arcmin": 30.0}}
+    assert cli.main(["simulate", str(write(tmp_path, other, "other.yaml")), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "map store maps.zarr: fwhm_arcmin is 60.0 in the store but the run asks for 30.0" in err
+    with pytest.raises(FileNotFoundError, match="no-such.zarr"):
+        measure.StoreSource(tmp_path / "no-such.zarr")

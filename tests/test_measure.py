@@ -1,0 +1,105 @@
+"""Ensemble measurement: chunking-, scheduler- and storage-independent results; append; groups."""
+
+import numpy as np
+import pytest
+
+from ensemble import generators, masks, measure, statistics, store
+
+NSIDE, LMAX, NSIM = 32, 95, 64
+EXPECT = {"nside": NSIDE, "lmax": LMAX, "fwhm_arcmin": 0.0, "units": "dimensionless"}
+THRESHOLDS = statistics.Thresholds.uniform(-2, 2, 17)
+
+
+def make_generator(root_seed=2026):
+    return generators.GaussianSI(generators.toy_spectrum(LMAX), NSIDE, root_seed=root_seed)
+
+
+@pytest.fixture(scope="module")
+def footprint():
+    return masks.Footprint(masks.galactic_cut(NSIDE, 12.7), name="galcut")
+
+
+@pytest.fixture(scope="module")
+def client():
+    from distributed import Client, LocalCluster
+
+    with LocalCluster(processes=True, n_workers=2, threads_per_worker=1, dashboard_address=None) as cluster, \
+            Client(cluster) as c:
+        yield c
+
+
+def stream(path, footprint, sims=range(NSIM), thresholds=THRESHOLDS, observed=None, **kwargs):
+    source = measure.StreamSource(make_generator(), sims, EXPECT, observed=observed)
+    return measure.measure_ensemble(source, path, footprint, thresholds, progress=False, **kwargs)
+
+
+def values(path, group="default", names=("alpha", "D", "tensor", "M", "f")):
+    ds = store.open_results(path, group)
+    return {name: ds[name].values for name in names} | {"sim": ds.sim.values, "complete": ds.complete.values}
+
+
+def assert_identical(a, b):
+    for name in a:
+        assert np.array_equal(a[name], b[name]), name
+
+
+def test_results_do_not_depend_on_chunking_or_scheduler(tmp_path, footprint, client):
+    reference = None
+    for label, chunk, kwargs in [("c8", 8, {}), ("c16", 16, {"num_threads": 2}), ("c64", 64, {}),
+                                 ("cluster16", 16, {"client": client})]:
+        path = tmp_path / f"{label}.zarr"
+        stream(path, footprint, chunk_size=chunk, **kwargs)
+        got = values(path)
+        assert got["complete"].all() and np.array_equal(got["sim"], np.arange(NSIM))
+        reference = reference or got
+        assert_identical(reference, got)
+    # an independent route: the statistics layer on the float32 maps drawn in one batch
+    maps = make_generator().draw_batch(range(NSIM)).astype(np.float32)
+    direct = statistics.measure(maps, footprint, THRESHOLDS)
+    np.testing.assert_array_equal(reference["alpha"], direct.alpha.values)
+    np.testing.assert_array_equal(reference["D"], direct.D.values)
+
+
+def test_stored_equals_streamed(tmp_path, footprint, client):
+    maps = tmp_path / "maps.zarr"
+    store.build_map_store(maps, make_generator(), range(NSIM), expect=EXPECT, chunk_size=16, client=client,
+                          progress=False)
+    measure.measure_ensemble(measure.StoreSource(maps, EXPECT), tmp_path / "stored.zarr", footprint, THRESHOLDS,
+                             progress=False)
+    stream(tmp_path / "streamed.zarr", footprint, chunk_size=16)
+    assert_identical(values(tmp_path / "stored.zarr"), values(tmp_path / "streamed.zarr"))
+
+
+def test_append_resume_and_observed(tmp_path, footprint):
+    path = tmp_path / "results.zarr"
+    planted = generators.PlantedAnisotropy(generators.toy_spectrum(LMAX), NSIDE, 2.0, root_seed=5)
+    assert len(stream(path, footprint, range(40), chunk_size=16, observed=(planted, 0))) == 3
+    # interrupted: the last chunk was never marked complete
+    import zarr
+
+    zarr.open_array(path / "default" / "sims" / "complete", mode="r+")[32:40] = False
+    again = stream(path, footprint, range(NSIM), chunk_size=16)
+    assert again == [32, 48]  # only the unfinished and the new chunks
+    stream(tmp_path / "once.zarr", footprint, chunk_size=16)
+    assert_identical(values(tmp_path / "once.zarr"), values(path))
+    obs = store.open_results(path, part="observed")
+    direct = statistics.measure(planted.draw(0).astype(np.float32), footprint, THRESHOLDS)
+    np.testing.assert_array_equal(obs.alpha.values, direct.alpha.values)
+    # the planted anisotropy is an outlier of the SI ensemble in D
+    assert float(obs.D) > np.percentile(store.open_results(path).D.values, 95)
+
+
+def test_other_thresholds_need_another_group(tmp_path, footprint):
+    path = tmp_path / "results.zarr"
+    stream(path, footprint, range(16))
+    other = statistics.Thresholds.uniform(-1, 1, 9)
+    with pytest.raises(store.StoreMismatch, match=r"group 'default': nu is .* but the run asks for"):
+        stream(path, footprint, range(16), thresholds=other)
+    full = masks.Footprint.full_sky(NSIDE)
+    with pytest.raises(store.StoreMismatch, match="mask is .galcut. in the store but the run asks for .full-sky."):
+        stream(path, full, range(16))
+    stream(path, full, range(16), thresholds=other, group="fullsky-9")
+    ds = store.open_results(path, "fullsky-9")
+    direct = statistics.measure(make_generator().draw_batch(range(16)).astype(np.float32), full, other)
+    np.testing.assert_array_equal(ds.alpha.values, direct.alpha.values)
+    np.testing.assert_array_equal(ds.nu.values, other.values)
