@@ -27,26 +27,28 @@ BAD_LIMIT = 1e30  # |value| at or above this (or NaN) is UNSEEN/invalid
 RUN_GEOMETRY = ("cos_theta", "sin_theta", "cos_phi0", "sin_phi0", "cos_dphi", "sin_dphi")
 
 
+@numba.njit(nogil=True, cache=True, inline="always")
+def _invalid(a, b, c):
+    """True if any of the three values is NaN, infinite or UNSEEN."""
+    return not (abs(a) < BAD_LIMIT and abs(b) < BAD_LIMIT and abs(c) < BAD_LIMIT)
+
+
 @numba.njit(nogil=True, cache=True)
-def masked_moments(u, u_theta, u_phi, runs):
-    """Mean and std (ddof 0, two passes in float64) of ``u`` over the pixel runs, and the number
-    of NaN, infinite or UNSEEN values among ``u, u_theta, u_phi`` there."""
+def masked_moments(u, runs):
+    """Mean and std (ddof 0) of ``u`` over the pixel runs, in one float64 pass on values
+    shifted by the first one (no cancellation for fields whose offset exceeds their std)."""
+    shift = np.float64(u[runs[0, 0]])
     n = 0
     s = 0.0
-    nbad = 0
-    for r in range(runs.shape[0]):
-        for p in range(runs[r, 0], runs[r, 1]):
-            s += u[p]
-            if not (abs(u[p]) < BAD_LIMIT and abs(u_theta[p]) < BAD_LIMIT and abs(u_phi[p]) < BAD_LIMIT):
-                nbad += 1
-        n += runs[r, 1] - runs[r, 0]
-    mean = s / n
     s2 = 0.0
     for r in range(runs.shape[0]):
         for p in range(runs[r, 0], runs[r, 1]):
-            d = u[p] - mean
+            d = u[p] - shift
+            s += d
             s2 += d * d
-    return mean, np.sqrt(s2 / n), nbad
+        n += runs[r, 1] - runs[r, 0]
+    m = s / n
+    return shift + m, np.sqrt(max(s2 / n - m * m, 0.0))
 
 
 @numba.njit(nogil=True, cache=True)
@@ -70,10 +72,11 @@ def fused_map_tensors(u, u_theta, u_phi, runs, geometry, weights, nu, dnu, domeg
     :data:`RUN_GEOMETRY`; weights: (n,) D weights of the unmasked pixels in run order;
     nu: (nnu,) increasing bin centres; dnu: bin width; domega: pixel solid angle (sr).
     Outputs: tensor (nnu, 3), counts (nnu,) pixels per bin, dtensor (6,).
-    Returns the (mean, std) used to rescale the field and the count of invalid pixels; if that
-    count is not 0 the outputs are not computed.
+    Returns the (mean, std) used to rescale the field and the count of NaN, infinite or UNSEEN
+    values among the three maps at the unmasked pixels; if that count is not 0 or the std is 0,
+    the outputs are meaningless and must be discarded.
     """
-    mean, std, nbad = masked_moments(u, u_theta, u_phi, runs)
+    mean, std = masked_moments(u, runs)
     half = 0.5 * dnu
     norm = domega / (16.0 * np.pi * dnu)
     nnu = nu.size
@@ -82,7 +85,11 @@ def fused_map_tensors(u, u_theta, u_phi, runs, geometry, weights, nu, dnu, domeg
     tensor[:] = 0.0
     counts[:] = 0
     dtensor[:] = 0.0
-    if nbad > 0 or std == 0.0:
+    nbad = 0
+    if not std > 0.0:  # constant, or NaN/inf in u: only count the invalid values
+        for r in range(runs.shape[0]):
+            for p in range(runs[r, 0], runs[r, 1]):
+                nbad += _invalid(u[p], u_theta[p], u_phi[p])
         return mean, std, nbad
     inv_std = 1.0 / std
     mxx = myy = mzz = mxy = mxz = myz = 0.0
@@ -92,22 +99,26 @@ def fused_map_tensors(u, u_theta, u_phi, runs, geometry, weights, nu, dnu, domeg
         cp, sp = geometry[r, 2], geometry[r, 3]
         cd, sd = geometry[r, 4], geometry[r, 5]
         for p in range(runs[r, 0], runs[r, 1]):
+            w = weights[k]
+            k += 1
+            c, s = cp, sp
+            cp, sp = cp * cd - sp * sd, sp * cd + cp * sd
+            if _invalid(u[p], u_theta[p], u_phi[p]):
+                nbad += 1
+                continue
             x = (u[p] - mean) * inv_std
             gt = u_theta[p] * inv_std
             gp = u_phi[p] * inv_std
             # g = gt e_θ + gp e_φ, e_θ = (cosθ cosφ, cosθ sinφ, −sinθ), e_φ = (−sinφ, cosφ, 0)
-            gx = gt * ct * cp - gp * sp
-            gy = gt * ct * sp + gp * cp
+            gx = gt * ct * c - gp * s
+            gy = gt * ct * s + gp * c
             gz = -gt * st
-            w = weights[k]
-            k += 1
             mxx += w * gx * gx
             myy += w * gy * gy
             mzz += w * gz * gz
             mxy += w * gx * gy
             mxz += w * gx * gz
             myz += w * gy * gz
-            cp, sp = cp * cd - sp * sd, sp * cd + cp * sd
             g2 = gt * gt + gp * gp
             if g2 == 0.0:
                 continue
