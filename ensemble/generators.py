@@ -74,9 +74,13 @@ class MapGenerator:
 
         return synthesis_with_derivatives(self.alm(sim), self.nside)
 
-    def draw_batch(self, sims) -> np.ndarray:
-        """Maps ``(len(sims), 3, npix)``."""
-        return np.stack([self.draw(s) for s in sims])
+    def draw_batch(self, sims, dtype=np.float64) -> np.ndarray:
+        """Maps ``(len(sims), 3, npix)`` in ``dtype`` (computed in float64, then cast)."""
+        sims = list(sims)
+        out = np.empty((len(sims), 3, 12 * self.nside**2), dtype=dtype)
+        for k, sim in enumerate(sims):
+            out[k] = self.draw(sim)
+        return out
 
     def attrs(self) -> dict:
         return {"generator": type(self).__name__, "nside": self.nside, "lmax": self.lmax,

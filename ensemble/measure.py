@@ -55,7 +55,7 @@ class StreamSource:
         self._observed = observed
 
     def load(self, lo: int, hi: int) -> np.ndarray:
-        return np.asarray(self.generator.draw_batch(self.sims[lo:hi]), dtype=np.float32)
+        return self.generator.draw_batch(self.sims[lo:hi], dtype=np.float32)
 
     def observed(self):
         if self._observed is None:

@@ -130,7 +130,7 @@ def _write_observed(group: zarr.Group, observed: np.ndarray, attrs: dict, label:
 
 def _simulate_chunk(path: str, generator, first: int, lo: int, hi: int) -> int:
     """Draw sims ``first+lo … first+hi−1``, write their maps, then mark them complete."""
-    maps = np.asarray(generator.draw_batch(range(first + lo, first + hi)), dtype=np.float32)
+    maps = generator.draw_batch(range(first + lo, first + hi), dtype=np.float32)
     group = zarr.open_group(path, mode="r+")
     group["maps"][lo:hi] = maps
     group["complete"][lo:hi] = True

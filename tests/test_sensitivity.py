@@ -1,0 +1,51 @@
+"""The toy nSI sensitivity study: band-pass, dust mask, noise scaling, and loss of power with γ."""
+
+import numpy as np
+import pytest
+
+from ensemble import masks, sensitivity, statistics
+
+
+def test_bandpass_values():
+    f = sensitivity.bandpass(60)
+    assert np.all(f[:35] == 0) and f[35] == pytest.approx(0, abs=1e-15) and np.all(f[40:] == 1)
+    assert f[37] == pytest.approx(np.cos(np.pi / 2 * 3 / 5) ** 2)
+    assert np.all(np.diff(f) >= 0)
+
+
+@pytest.fixture(scope="module")
+def study():
+    nside = 64
+    signal = sensitivity.smooth_to_maps(sensitivity.synthetic_dust_alm(nside, np.random.default_rng(3), anisotropy=0.3), nside)
+    mask = sensitivity.std_mask(signal[0], 16, fsky=0.6)
+    footprint = masks.Footprint(mask, name="dust std")
+    return sensitivity.SensitivityStudy(signal, footprint, statistics.Thresholds.uniform(-2, 2, 21), nsims=100, chunk=50)
+
+
+def test_dust_mask_keeps_the_quiet_sky(study):
+    assert study.footprint.fsky == pytest.approx(0.6, abs=0.01)
+    u = study.signal[0]
+    assert u[study.footprint.mask].std() < u[~study.footprint.mask].std()
+    threshold = sensitivity.std_mask(u, 16, threshold=np.inf)
+    assert threshold.all()
+
+
+def test_noise_is_scaled_to_gamma(study):
+    noise = study.noise()
+    pix = study.footprint.pixels
+    for gamma in (2.0, 0.5):
+        added = study.noisy_map(gamma, noise) - study.signal
+        assert study.signal[0, pix].std() / added[0, pix].std() == pytest.approx(gamma, rel=1e-10)
+
+
+def test_noise_dilutes_the_anisotropy(study):
+    out = study.run(progress=False)
+    d = out.D.sel(result="value").values
+    assert np.all(np.diff(d) < 0)  # γ = ∞, 2, 1, 0.5
+    assert float(out.D.sel(result="p", gamma=np.inf)) < 0.02
+    assert float(out.alpha_calibrated_p.sel(gamma=np.inf)) < 0.02
+    fisher = out.alpha_fisher_p.values
+    assert fisher[0] < 1e-6 and fisher[-1] > fisher[0]
+    # the SI simulations share the noisy map's spectrum: their median trace matches the map's
+    ratio = out.trace.sel(result="value") / out.trace.sel(result="median")
+    assert float(np.abs(ratio.sel(gamma=0.5) - 1).mean()) < 0.1
