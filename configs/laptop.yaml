@@ -1,6 +1,9 @@
 # A laptop run: 256 SI Gaussian simulations at Nside 64 on threads.
 #   ensemble simulate configs/laptop.yaml      # build (rerun to resume; raise sims.stop to append)
 #   ensemble measure configs/laptop.yaml       # measure the store into results
+#   ensemble infer configs/laptop.yaml         # p-values into laptop-results.zarr/galcut-33/inference
+#   ensemble report configs/laptop.yaml        # figures and summary in laptop-results-report/galcut-33
+#   ensemble query laptop-results.zarr --nu 0  # the numbers by label
 generator:
   kind: gaussian-si        # gaussian-si | planted | lcdm | white-noise | striped-noise
   nside: 64
@@ -25,5 +28,15 @@ measure:
   thresholds: {start: -2.0, stop: 2.0, num: 33}
   mask: {kind: galactic-cut, latitude_deg: 12.7}
   directions_nside: 8
+infer:
+  estimator: add-one       # add-one: (k+1)/(N+1) | exact: k/N
+  limits: index            # index (the paper's recipe) | quantile
+  nu_range: [-2.0, 2.0]    # thresholds combined into one p-value
+  beta: true               # Beta fits of alpha per threshold
+report:
+  # out: laptop-results-report/galcut-33   # default: <results>-report/<group>
+  spectra_sims: 100        # sims in the EE power spectra (MASTER, maps from simulate.store)
+  apodization_deg: 5.0
+  alpha_nu: 0.0            # threshold of the alpha histogram
 compute:
   scheduler: threads

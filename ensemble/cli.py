@@ -143,6 +143,149 @@ def _add_run_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def _results_target(args):
+    """``(config or None, result store, group or None)`` of ``infer`` / ``report``: the target
+    is a YAML run config (its ``measure.results`` and ``measure.group``) or a result store."""
+    from pathlib import Path
+
+    from .config import load_config
+
+    target = Path(args.target)
+    if not target.is_file():
+        return None, target, args.group
+    cfg = load_config(target)
+    if cfg.measure is None:
+        raise ValueError(f"config {target}: no 'measure' section (it names the result store)")
+    return cfg, cfg.measure.results, args.group or cfg.measure.group
+
+
+def _infer_options(args, cfg) -> dict:
+    from .config import InferConfig
+
+    base = (cfg.infer if cfg else InferConfig()).model_dump()
+    given = {"estimator": args.estimator, "limits": args.limits,
+             "nu_range": tuple(args.nu_range) if args.nu_range else None}
+    return InferConfig(**{**base, **{k: v for k, v in given.items() if v is not None}}).model_dump()
+
+
+def _run_inference(cfg, results, group, options):
+    from . import report
+
+    config = cfg.model_dump(mode="json", include={"generator", "measure", "infer"}) if cfg else None
+    return report.infer_store(results, group, **options, config=config)
+
+
+@_reporting_errors
+def _infer(args) -> int:
+    from . import report
+
+    cfg, results, group = _results_target(args)
+    ds = _run_inference(cfg, results, group, _infer_options(args, cfg))
+    if not args.quiet:
+        numbers = report.summary(ds)
+        print(f"inference {numbers['results_store']}/inference: {numbers['n_sims']} sims, "
+              f"alpha Fisher p {numbers['alpha_fisher_p']:.4g}, calibrated p {numbers['alpha_calibrated_p']:.4g}, "
+              f"D {numbers['D']:.4g} (p {numbers['D_p']:.4g}, sims' median {numbers['D_median_sims']:.4g})")
+    return 0
+
+
+@_reporting_errors
+def _query(args) -> int:
+    from . import query
+
+    names = [n.strip() for v in args.var or [] for n in v.split(",") if n.strip()] or None
+    ds = query.select(query.open_any(args.store, args.group, args.part), names, sim=args.sim, nu=args.nu)
+    print(query.to_json(ds) if args.json else query.to_table(ds))
+    return 0
+
+
+def _report_maps(args, cfg, rep):
+    """The map store of the spectra: the option, the config's, or the measured store if it exists."""
+    from pathlib import Path
+
+    if args.maps or rep.maps:
+        return Path(args.maps or rep.maps)
+    if cfg is None or cfg.measure.source != "store":
+        return None
+    path = cfg.measure.store or (cfg.simulate.store if cfg.simulate else None)
+    return path if path is not None and Path(path).exists() else None
+
+
+@_reporting_errors
+def _report(args) -> int:
+    from pathlib import Path
+
+    from . import masks, query, report
+    from .config import ReportConfig
+
+    cfg, results, group = _results_target(args)
+    group = query.resolve_group(results, group)
+    rep = cfg.report if cfg else ReportConfig()
+    if args.reinfer or "inference" not in query.groups(results)[group]:
+        _run_inference(cfg, results, group, _infer_options(args, cfg))
+    nside = int(query.open_any(results, group, "sims").attrs["nside"])
+    if cfg is not None:
+        footprint = cfg.measure.mask.build(nside)
+    elif args.galactic_cut is not None:
+        footprint = masks.Footprint(masks.galactic_cut(nside, args.galactic_cut), name=f"|b|>{args.galactic_cut:g}")
+    else:
+        footprint = None
+    results_path = Path(results)
+    out = Path(args.out or rep.out or results_path.with_name(f"{results_path.stem}-report") / group)
+    written = report.write_report(
+        results, group, out, maps=_report_maps(args, cfg, rep), footprint=footprint,
+        spectra_sims=args.spectra_sims or rep.spectra_sims, apodization_deg=rep.apodization_deg,
+        alpha_nu=rep.alpha_nu)
+    if not args.quiet:
+        print(f"report of {results}/{group} in {out}: " + ", ".join(p.name for p in written))
+    return 0
+
+
+def _add_infer_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("target", help="YAML run configuration, or a result store")
+    parser.add_argument("--group", help="result group (default: the config's, or the store's only group)")
+    parser.add_argument("--estimator", choices=("add-one", "exact"), help="p-value estimator (overrides the config)")
+    parser.add_argument("--limits", choices=("index", "quantile"), help="68%% limits (overrides the config)")
+    parser.add_argument("--nu-range", type=float, nargs=2, metavar=("LOW", "HIGH"),
+                        help="thresholds combined into one p-value (overrides the config)")
+    parser.add_argument("--quiet", action="store_true", help="print nothing on success")
+
+
+@_reporting_errors
+def _ingest(args) -> int:
+    from . import compute, ingest
+
+    cfg = _run_config(args)
+    if cfg.ingest is None:
+        raise ValueError(f"config {args.config}: no 'ingest' section")
+    with compute.scheduler(cfg.compute) as client:
+        reports = ingest.ingest(cfg, client, num_threads=cfg.compute.num_threads, progress=not args.quiet)
+    for r in reports:
+        extra = f", {len(r.unavailable)} requested not offered by the source" if r.unavailable else ""
+        print(f"map store {r.path} ({r.kind}): {r.held} sims, prepared {len(r.prepared)} now{extra}")
+    return 0
+
+
+def _sources(args) -> int:
+    from .sources import list_sources
+
+    rows = [("name", "module", "description"), *list_sources()]
+    widths = [max(len(row[k]) for row in rows) for k in range(2)]
+    for name, module, description in rows:
+        print(f"{name:<{widths[0]}}  {module:<{widths[1]}}  {description}")
+    return 0
+
+
+def _lookalikes(args) -> int:
+    from .lookalike import write_lookalikes
+
+    written = write_lookalikes(args.outdir, nside=args.nside, nsims=args.nsims, seed=args.seed,
+                               pipelines=tuple(args.pipelines), missing_cmb=tuple(args.missing_cmb))
+    print(f"{args.outdir}: " + ", ".join(f"{len(paths)} {kind}" for kind, paths in written.items())
+          + f" files at Nside {args.nside}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ensemble", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -161,6 +304,45 @@ def build_parser() -> argparse.ArgumentParser:
     measure = sub.add_parser("measure", help="measure a map store or a streamed generator into a result store")
     _add_run_options(measure)
     measure.set_defaults(func=_measure)
+    infer = sub.add_parser("infer", help="p-values, limits and combined p-values of a result group, "
+                                         "written to <results>/<group>/inference")
+    _add_infer_options(infer)
+    infer.set_defaults(func=_infer)
+    query = sub.add_parser("query", help="print variables of a result group by label (table or JSON)")
+    query.add_argument("store", help="result store")
+    query.add_argument("--group", help="result group (default: the store's only group)")
+    query.add_argument("--part", choices=("sims", "observed", "inference"), default="inference")
+    query.add_argument("--var", action="append", help="variable(s), repeatable or comma-separated "
+                                                        "(default: alpha, p-values, D)")
+    query.add_argument("--sim", help="simulation ids: 3 or 3:5 (ids 3 and 4)")
+    query.add_argument("--nu", help="thresholds: 0 (the nearest) or -1:1 (all in [-1, 1])")
+    query.add_argument("--json", action="store_true", help="JSON instead of a text table")
+    query.set_defaults(func=_query)
+    report = sub.add_parser("report", help="figures (PNG) and summary of a result group")
+    _add_infer_options(report)
+    report.add_argument("--out", help="output directory (default: <results>-report/<group>)")
+    report.add_argument("--maps", help="map store for the EE power spectra (default: the config's)")
+    report.add_argument("--spectra-sims", type=int, help="sims in the power spectra (default 100)")
+    report.add_argument("--galactic-cut", type=float, help="|b| cut (deg) of the results' mask, without a config "
+                                                           "(default: full sky)")
+    report.add_argument("--reinfer", action="store_true", help="rerun the inference even if stored")
+    report.set_defaults(func=_report)
+    ingest = sub.add_parser("ingest", help="prepare a source's observed map and simulations into map stores "
+                                           "(resumable)")
+    ingest.add_argument("config", help="YAML run configuration with 'source' and 'ingest' sections")
+    ingest.add_argument("--scheduler", help="threads | processes | tcp://host:port | jobqueue (overrides the config)")
+    ingest.add_argument("--quiet", action="store_true", help="no progress")
+    ingest.set_defaults(func=_ingest)
+    sources = sub.add_parser("sources", help="list the map sources (built-in and plug-ins)")
+    sources.set_defaults(func=_sources)
+    lookalikes = sub.add_parser("lookalikes", help="write synthetic files in the Planck PR3 / FFP10 layouts")
+    lookalikes.add_argument("outdir")
+    lookalikes.add_argument("--nside", type=int, default=256)
+    lookalikes.add_argument("--nsims", type=int, default=12, help="CMB and noise simulations 0..nsims-1")
+    lookalikes.add_argument("--pipelines", nargs="+", default=["smica"], help="smica nilc sevem commander")
+    lookalikes.add_argument("--missing-cmb", nargs="*", type=int, default=[], help="CMB ids left out (as FFP10's 970)")
+    lookalikes.add_argument("--seed", type=int, default=0)
+    lookalikes.set_defaults(func=_lookalikes)
     return parser
 
 

@@ -2,7 +2,8 @@
 
 One YAML file describes a run; ``ensemble simulate`` reads ``generator`` and ``simulate``,
 ``ensemble measure`` reads ``measure`` (and ``generator`` when streaming), both read
-``compute``. See ``configs/laptop.yaml`` and ``configs/cluster.yaml``.
+``compute``; ``ensemble infer`` and ``ensemble report`` read ``measure`` (the result store),
+``infer`` and ``report`` (both optional). See ``configs/laptop.yaml`` and ``configs/cluster.yaml``.
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ from typing import Callable, Literal
 import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from .prepare import PreparationConfig
 
 
 class _Model(BaseModel):
@@ -174,11 +177,161 @@ class ComputeConfig(_Model):
         return self
 
 
+class InferConfig(_Model):
+    """Method choices of :func:`ensemble.inference.infer` (see its module docs)."""
+
+    estimator: Literal["add-one", "exact"] = "add-one"
+    limits: Literal["index", "quantile"] = "index"
+    nu_range: tuple[float, float] = (-2.0, 2.0)
+    beta: bool = True
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.nu_range[1] < self.nu_range[0]:
+            raise ValueError(f"nu_range: expected (low, high), got {list(self.nu_range)}")
+        return self
+
+
+class ReportConfig(_Model):
+    """Figures and summary of ``ensemble report``; ``out`` default: ``<results>-report/<group>``;
+    ``maps``: a map store for the power spectra (default: ``measure.store`` or
+    ``simulate.store``, if present)."""
+
+    out: Path | None = None
+    maps: Path | None = None
+    spectra_sims: int = Field(100, ge=2, description="simulations whose MASTER spectra are shown")
+    apodization_deg: float = Field(5.0, ge=0.0, description="FWHM of the mask apodization (degrees)")
+    alpha_nu: float = Field(0.0, description="threshold of the α histogram")
+
+
+class SourceConfig(BaseModel):
+    """A map source of :mod:`ensemble.sources` (built-in or ``ensemble.sources`` plug-in) by
+    ``name``; every other key is a keyword argument of its class (``data_dir``, ``sims_dir``,
+    ``fwhm_arcmin``, …), checked against the class's signature."""
+
+    model_config = ConfigDict(extra="allow", frozen=True)
+
+    name: str
+
+    @property
+    def options(self) -> dict:
+        return dict(self.model_extra or {})
+
+    def source_class(self):
+        from .sources import available_sources
+
+        classes = available_sources()
+        if self.name not in classes:
+            raise ValueError(f"unknown source {self.name!r}; available: {sorted(classes)}")
+        return classes[self.name]
+
+    @model_validator(mode="after")
+    def _check(self):
+        import inspect
+
+        try:
+            inspect.signature(self.source_class()).bind(**self.options)
+        except TypeError as exc:
+            raise ValueError(f"source {self.name!r}: {exc}") from None
+        return self
+
+    def build(self, **overrides):
+        """The configured :class:`~ensemble.sources.Source` (``overrides``: e.g. ``kind``)."""
+        from .sources import get_source
+
+        return get_source(self.name, **{**self.options, **overrides})
+
+
+SIM_KINDS = ("cmb+noise", "cmb", "noise")
+
+
+class IngestConfig(_Model):
+    """``ensemble ingest``: the observed map and simulations ``sims`` of the run's ``source``,
+    prepared by ``preparation``, into one map store per kind of ``stores`` (``cmb+noise``: CMB k
+    + noise k, ``cmb``, ``noise``; the kind is passed to the source unless it is cmb+noise).
+
+    sims: ``all`` (every simulation the source offers), ``{start, stop}`` or a list of ids; ids
+    the source does not offer (FFP10's CMB 00970) are left out and recorded. skip_bad_files:
+    unreadable files are skipped and recorded (else the run fails listing them, after
+    ingesting the readable ones). in_flight: simulations being prepared at once (default: 2 per
+    worker thread)."""
+
+    sims: Literal["all"] | SimRange | list[int] = "all"
+    preparation: PreparationConfig = Field(default_factory=PreparationConfig)
+    stores: dict[Literal["cmb+noise", "cmb", "noise"], Path]
+    skip_bad_files: bool = False
+    in_flight: int | None = Field(None, ge=1)
+
+    @model_validator(mode="after")
+    def _check(self):
+        if not self.stores:
+            raise ValueError("stores: give at least one of cmb+noise, cmb, noise with its path")
+        if isinstance(self.sims, list) and len(set(self.sims)) != len(self.sims):
+            raise ValueError(f"sims: ids must be unique, got {self.sims}")
+        return self
+
+    def ids(self, available: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(ids to ingest, requested ids the source does not offer)`` for ``available`` ids."""
+        if self.sims == "all":
+            return np.asarray(available, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        wanted = np.asarray(list(self.sims.ids() if isinstance(self.sims, SimRange) else self.sims), dtype=np.int64)
+        offered = np.isin(wanted, available)
+        return wanted[offered], wanted[~offered]
+
+    def expect(self) -> dict:
+        """What the stores must carry: the prepared maps' nside, lmax, fwhm_arcmin, units."""
+        p = self.preparation
+        return {"nside": p.nside_out, "lmax": p.ell_max, "fwhm_arcmin": p.fwhm_out_arcmin, "units": "uK"}
+
+
 class RunConfig(_Model):
+    """A run. With an ``ingest`` section, ``generator`` defaults to the prepared maps' Nside,
+    lmax, beam and units (what ``ensemble measure`` checks a store against) and
+    ``measure.store`` to the cmb+noise store."""
+
     generator: GeneratorConfig = Field(default_factory=GeneratorConfig)
     simulate: SimulateConfig | None = None
     measure: MeasureConfig | None = None
+    source: SourceConfig | None = None
+    ingest: IngestConfig | None = None
+    infer: InferConfig = Field(default_factory=InferConfig)
+    report: ReportConfig = Field(default_factory=ReportConfig)
     compute: ComputeConfig = Field(default_factory=ComputeConfig)
+
+
+    @model_validator(mode="before")
+    @classmethod
+    def _ingest_defaults(cls, data):
+        ingest = data.get("ingest") if isinstance(data, dict) else None
+        if not isinstance(ingest, dict):
+            return data
+        try:
+            expect = IngestConfig.model_validate(ingest).expect()
+        except (ValidationError, ValueError):
+            return data  # reported by the field validation
+        data = dict(data)
+        if "generator" not in data:
+            data["generator"] = {"kind": "lcdm", "nside": expect["nside"], "lmax": expect["lmax"],
+                                 "fwhm_arcmin": expect["fwhm_arcmin"], "units": expect["units"]}
+        measure, stores = data.get("measure"), ingest.get("stores") or {}
+        if isinstance(measure, dict) and measure.get("store") is None and "cmb+noise" in stores:
+            data["measure"] = {**measure, "store": stores["cmb+noise"]}
+        return data
+
+    @model_validator(mode="after")
+    def _check_ingest(self):
+        if self.ingest is None:
+            return self
+        if self.source is None:
+            raise ValueError("ingest needs a 'source' section (name and options)")
+        if "kind" in self.source.options:
+            raise ValueError("source.kind: with an ingest section the kinds are the keys of ingest.stores")
+        have = self.generator.expect()
+        want = self.ingest.expect()
+        if have != want:
+            raise ValueError(f"generator: {have} differs from the prepared maps {want} (ingest.preparation); "
+                             "leave 'generator' out to use the latter")
+        return self
 
 
 def load_config(path: str | Path) -> RunConfig:

@@ -51,12 +51,49 @@ def alpha_distribution_figure(sims: xr.Dataset, nu: float = 0.0, ax=None):
     ax = ax or plt.subplots(figsize=(6, 4))[1]
     values = np.asarray(sims.alpha.sel(nu=nu, method="nearest").values)
     a, b, _, _ = scipy.stats.beta.fit(values, floc=0.0, fscale=1.0)
-    ax.hist(values, bins=40, density=True, color="tab:blue", alpha=0.7, label=f"{values.size} simulations")
+    ax.hist(values, bins=int(np.clip(values.size // 5, 10, 40)), density=True, color="tab:blue", alpha=0.7,
+            label=f"{values.size} simulations")
     x = np.linspace(values.min(), values.max(), 300)
     ax.plot(x, scipy.stats.beta.pdf(x, a, b), "k", label=f"Beta(a={a:.1f}, b={b:.2f})")
     ax.set_xlabel(rf"$\alpha(\nu={float(sims.nu.sel(nu=nu, method='nearest')):.2f})$")
+    ax.set_ylabel("probability density")
     ax.legend(fontsize=8)
     return ax
+
+
+def correlation_figure(result: xr.Dataset, ax=None):
+    """Correlation matrix of α between thresholds over the simulations (``alpha_correlation``)."""
+    ax = ax or plt.subplots(figsize=(5.2, 4.4))[1]
+    corr = result.alpha_correlation
+    nu, dnu = corr.nu.values, float(np.diff(corr.nu.values).mean()) if corr.sizes["nu"] > 1 else 1.0
+    extent = (nu[0] - dnu / 2, nu[-1] + dnu / 2, nu[-1] + dnu / 2, nu[0] - dnu / 2)
+    image = ax.imshow(corr.values, cmap="RdBu_r", vmin=-1, vmax=1, extent=extent)
+    ax.figure.colorbar(image, ax=ax, label=r"correlation of $\alpha$")
+    ax.set_xlabel(r"$\nu$")
+    ax.set_ylabel(r"$\nu$")
+    ax.set_title(f"{int(result.nsim)} simulations", fontsize=9)
+    return ax
+
+
+def spectra_figure(spectra: xr.Dataset, label: str = "data"):
+    """EE bandpowers D_l of the data and the simulations' mean ± 1σ (top) and the residual
+    (data − mean)/σ (bottom) from :func:`ensemble.powerspec.ensemble_spectra` with D_l bins."""
+    _, (top, bottom) = plt.subplots(2, 1, figsize=(6, 5.5), sharex=True, height_ratios=(2.2, 1))
+    ell = spectra.l_eff.values
+    mean, std = spectra.cl_mean.values, spectra.cl_std.values
+    top.fill_between(ell, mean - std, mean + std, color="tab:blue", alpha=0.3, lw=0)
+    top.plot(ell, mean, color="tab:blue", label=f"simulations: mean, 1$\\sigma$ ({spectra.sizes['sim']})")
+    top.plot(ell, spectra.data_cl.values, "o", color="k", ms=3, label=label)
+    units = spectra.attrs.get("units", "")
+    top.set_ylabel(r"$D_\ell^{EE}$" + (f" [{units}$^2$]" if units and units != "dimensionless" else ""))
+    top.set_title(f"MASTER, {spectra.attrs.get('apodization_fwhm_deg', 0):g}° apodized mask, "
+                  f"$f_{{sky}}$ = {spectra.attrs['fsky_w2']:.3f}", fontsize=9)
+    top.legend(fontsize=8)
+    bottom.axhline(0, color="0.5", lw=0.8)
+    bottom.plot(ell, spectra.residual.values, "o-", color="k", ms=3, lw=0.8)
+    bottom.set_xlabel(r"$\ell$")
+    bottom.set_ylabel(r"(data $-$ mean)/$\sigma$")
+    return top
 
 
 def save(ax, path: str | Path) -> Path:

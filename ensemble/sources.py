@@ -78,21 +78,21 @@ class PreparedEnsemble:
         self.nside, self.lmax = config.nside_out, config.ell_max
         self._sim_beam = None
 
-    def _prepare(self, maps: StokesMaps, beam: np.ndarray) -> np.ndarray:
-        return prepare_e(maps.q, maps.u, beam_in=beam if maps.beam is None else maps.beam,
+    def prepare(self, maps: StokesMaps) -> np.ndarray:
+        """The prepared map of ``maps`` read from the source (their beam, else the simulations')."""
+        if maps.beam is None and self._sim_beam is None:
+            self._sim_beam = self.source.simulation_beam()
+        return prepare_e(maps.q, maps.u, beam_in=self._sim_beam if maps.beam is None else maps.beam,
                          nside_in=maps.nside, config=self.config)
 
     def observed(self) -> np.ndarray:
-        maps = self.source.observed()
-        return self._prepare(maps, maps.beam)
+        return self.prepare(self.source.observed())
 
     def draw(self, sim: int) -> np.ndarray:
-        if self._sim_beam is None:
-            self._sim_beam = self.source.simulation_beam()
-        return self._prepare(self.source.simulation(int(sim)), self._sim_beam)
+        return self.prepare(self.source.simulation(int(sim)))
 
-    def draw_batch(self, sims) -> np.ndarray:
-        return np.stack([self.draw(s) for s in sims])
+    def draw_batch(self, sims, dtype=np.float64) -> np.ndarray:
+        return np.stack([self.draw(s) for s in sims]).astype(dtype, copy=False)
 
     @property
     def sims(self) -> np.ndarray:

@@ -5,7 +5,7 @@ Map store (one group)::
     maps      (sim, field, cells) float32   chunks (chunk_size, 3, npix), uncompressed
     complete  (sim) bool                    same sim chunks; set True AFTER the chunk's maps
     observed  (field, cells) float32        optional; attrs: its generator and sim id
-    sim       (sim) int64                   simulation ids (the generator's index)
+    sim       (sim) int64                   simulation ids (the generator's index; any unique ids)
     field     (field) str                   u, u_theta, u_phi
     cells     (cells) int64                 RING pixel ids; attrs grid_name, level, indexing_scheme
     attrs: units, nside, lmax, fwhm_arcmin, chunk_size, generator attrs, provenance
@@ -16,7 +16,9 @@ Result store: one group per measurement setup (thresholds, mask, directions), ho
 
 Work is split into whole sim chunks: a chunk not marked complete is rewritten whole, so an
 interrupted build rerun with the same command completes without recomputing finished chunks,
-and parallel tasks never write the same chunk. Reopening a store for a run whose attributes
+and parallel tasks never write the same chunk. Stores filled one simulation at a time by a
+single writer (:func:`open_sim_writer`, :func:`append_sim`; used for prepared data
+simulations) have chunks of one sim and hold complete sims only, in the order written. Reopening a store for a run whose attributes
 differ is a :class:`StoreMismatch` naming the store, the attribute and both values.
 """
 
@@ -102,7 +104,7 @@ def _cells_attrs(nside: int) -> dict:
     return {"grid_name": "healpix", "level": int(np.log2(nside)), "indexing_scheme": "ring"}
 
 
-def _create_map_store(path: Path, first: int, chunk_size: int, npix: int, nside: int, attrs: dict) -> None:
+def _create_map_store(path: Path, chunk_size: int, npix: int, nside: int, attrs: dict) -> None:
     """Create an empty store atomically (built beside ``path``, then renamed)."""
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -113,13 +115,14 @@ def _create_map_store(path: Path, first: int, chunk_size: int, npix: int, nside:
             compressed=False)
     _create(group, "complete", ("sim",), shape=(0,), dtype=bool, chunks=(chunk_size,),
             attrs={"long_name": "maps of this sim are written"})
-    _create(group, "sim", ("sim",), shape=(0,), dtype=np.int64, chunks=(chunk_size,), attrs={"first": first})
+    _create(group, "sim", ("sim",), shape=(0,), dtype=np.int64, chunks=(chunk_size,))
     _create(group, "field", ("field",), list(FIELDS))
     _create(group, "cells", ("cells",), _cells(npix), attrs=_cells_attrs(nside))
     os.rename(tmp, path)
 
 
-def _write_observed(group: zarr.Group, observed: np.ndarray, attrs: dict, label: str) -> None:
+def write_observed_map(group: zarr.Group, observed: np.ndarray, attrs: dict, label: str) -> None:
+    """Write the observed map ``(3, npix)`` (float32) with ``attrs``; if the store has one, check its attrs."""
     if "observed" in group:
         check_attrs(f"{label} (observed map)", dict(group["observed"].attrs), attrs)
         return
@@ -128,22 +131,44 @@ def _write_observed(group: zarr.Group, observed: np.ndarray, attrs: dict, label:
     arr[...] = np.asarray(observed, dtype=np.float32)
 
 
-def _simulate_chunk(path: str, generator, first: int, lo: int, hi: int) -> int:
-    """Draw sims ``first+lo … first+hi−1``, write their maps, then mark them complete."""
-    maps = generator.draw_batch(range(first + lo, first + hi), dtype=np.float32)
+def _simulate_chunk(path: str, generator, ids: np.ndarray, lo: int) -> int:
+    """Draw sims ``ids`` (positions ``lo…``), write their maps, then mark them complete."""
+    hi = lo + len(ids)
+    maps = generator.draw_batch(ids, dtype=np.float32)
     group = zarr.open_group(path, mode="r+")
     group["maps"][lo:hi] = maps
     group["complete"][lo:hi] = True
     return lo
 
 
-def build_map_store(path, generator, sims: range, *, expect: dict, chunk_size: int = 16, observed=None,
+def sim_ids(sims) -> np.ndarray:
+    """``sims`` (a range or a sequence of ints) as unique int64 ids ``(n,)``, in their order."""
+    ids = np.asarray(list(sims), dtype=np.int64).reshape(-1)
+    uniq, counts = np.unique(ids, return_counts=True)
+    if (counts > 1).any():
+        raise ValueError(f"simulation ids must be unique; repeated: {uniq[counts > 1][:10].tolist()}")
+    return ids
+
+
+def _new_ids(label: str, held: np.ndarray, sims) -> np.ndarray:
+    """The ids of ``sims`` not yet in the store, in their order; a range must continue a
+    contiguous store without a gap (as ``simulate`` appends)."""
+    ids = sim_ids(sims)
+    contiguous = held.size and np.array_equal(held, np.arange(held[0], held[0] + held.size))
+    if isinstance(sims, range) and contiguous and not held[0] <= sims.start <= held[-1] + 1:
+        raise StoreMismatch(f"{label}: holds sims {held[0]}..{held[-1]}; the run's sims "
+                            f"{sims.start}..{sims.stop - 1} would leave a gap or start before them")
+    return ids[~np.isin(ids, held)]
+
+
+def build_map_store(path, generator, sims, *, expect: dict, chunk_size: int = 16, observed=None,
                     config: dict | None = None, client=None, num_threads: int | None = None,
                     progress: bool = True) -> list[int]:
     """Create, append to or resume the map store at ``path`` so that it holds ``sims``.
 
-    generator: a :class:`~ensemble.generators.MapGenerator`; sims: a contiguous range of ids
-    (it may extend the store's range at its end); expect: ``nside, lmax, fwhm_arcmin, units``
+    generator: a :class:`~ensemble.generators.MapGenerator`; sims: a range or a sequence of
+    unique ids (ids not yet held are appended in their order; a range must continue a
+    contiguous store without a gap); expect: ``nside, lmax, fwhm_arcmin, units``
     recorded on creation and checked on reopening; chunk_size: sims per chunk (fixed at
     creation); observed: optional ``(maps (3, npix), attrs)``; client: a distributed Client or
     None (threads). Returns the start positions of the chunks written by this call.
@@ -156,26 +181,59 @@ def build_map_store(path, generator, sims: range, *, expect: dict, chunk_size: i
     label = f"map store {path}"
     if not path.exists():
         npix = 12 * generator.nside**2
-        _create_map_store(path, sims.start, chunk_size, npix, generator.nside,
+        _create_map_store(path, chunk_size, npix, generator.nside,
                           {**gen_attrs, **expect, "chunk_size": chunk_size, **provenance_attrs(config)})
     group = zarr.open_group(path, mode="r+")
     check_attrs(label, dict(group.attrs), {**gen_attrs, **expect})
-    first, held = int(group["sim"].attrs["first"]), group["sim"].shape[0]
-    if not first <= sims.start <= first + held:
-        raise StoreMismatch(f"{label}: holds sims {first}..{first + held - 1}; the run's sims "
-                            f"{sims.start}..{sims.stop - 1} would leave a gap or start before them")
-    stop = max(first + held, sims.stop)
-    if stop > first + held:
-        _resize_sims(group, stop - first)
-        group["sim"][held:] = np.arange(first + held, stop)
+    held = group["sim"][:]
+    new = _new_ids(label, held, sims)
+    if new.size:
+        _resize_sims(group, held.size + new.size)
+        group["sim"][held.size:] = new
+        held = np.concatenate([held, new])
     if observed is not None:
-        _write_observed(group, *observed, label)
+        write_observed_map(group, *observed, label)
     chunk = int(group["maps"].chunks[0])
     todo = pending_chunks(group["complete"][:], chunk)
     from dask import delayed
 
-    tasks = [delayed(_simulate_chunk, pure=False)(str(path), generator, first, lo, hi) for lo, hi in todo]
+    tasks = [delayed(_simulate_chunk, pure=False)(str(path), generator, held[lo:hi], lo) for lo, hi in todo]
     return compute.run(tasks, client, num_threads=num_threads, progress=progress)
+
+
+def open_sim_writer(path, nside: int, attrs: dict, *, expect: dict, config: dict | None = None) -> zarr.Group:
+    """The map store at ``path`` opened for :func:`append_sim` (created with chunks of one sim).
+
+    attrs: the maps' description (source, preparation), checked with ``expect`` on reopening;
+    a sim left unfinished at the end by an interrupted writer is dropped."""
+    from .provenance import provenance_attrs
+
+    path = Path(path)
+    label = f"map store {path}"
+    attrs = _json(attrs)
+    if not path.exists():
+        _create_map_store(path, 1, 12 * nside**2, nside, {**attrs, **expect, "chunk_size": 1,
+                                                          **provenance_attrs(config)})
+    group = zarr.open_group(path, mode="r+")
+    check_attrs(label, dict(group.attrs), {**attrs, **expect})
+    complete = group["complete"][:]
+    done = complete.size if complete.all() else int(np.argmin(complete))
+    if complete[done:].any():
+        raise StoreMismatch(f"{label}: unfinished sims before finished ones; not written by one writer")
+    if done < complete.size:
+        _resize_sims(group, done)
+    return group
+
+
+def append_sim(group: zarr.Group, sim: int, maps: np.ndarray) -> int:
+    """Append simulation ``sim`` (maps ``(3, npix)``, cast to float32) to a store opened by
+    :func:`open_sim_writer`: it is marked complete after its maps are written. Returns its position."""
+    pos = group["sim"].shape[0]
+    _resize_sims(group, pos + 1)
+    group["sim"][pos] = int(sim)
+    group["maps"][pos] = np.asarray(maps, dtype=np.float32)
+    group["complete"][pos] = True
+    return pos
 
 
 def open_map_store(path, expect: dict | None = None, *, require_complete: bool = True) -> xr.Dataset:

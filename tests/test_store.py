@@ -70,6 +70,39 @@ def test_append_equals_building_at_once(tmp_path):
         build(tmp_path / "grown.zarr", range(130, 140))
 
 
+def test_arbitrary_ids_with_gaps_append_and_resume(tmp_path):
+    ids = [0, 1, 2, 4, 7, 8, 9, 12, 13, 20]  # gaps, as FFP10's missing CMB 00970
+    path = tmp_path / "gaps.zarr"
+    build(path, ids[:6], chunk_size=4)
+    complete = zarr.open_array(path / "complete", mode="r+")
+    complete[4:6] = False  # an interrupted last chunk
+    assert build(path, ids, chunk_size=4) == [4, 8]  # the unfinished chunk and the new one
+    ds = store.open_map_store(path, EXPECT)
+    np.testing.assert_array_equal(ds.sim.values, ids)
+    for sim in (4, 9, 20):
+        np.testing.assert_array_equal(ds.maps.sel(sim=sim).values, make_generator().draw(sim).astype(np.float32))
+    assert build(path, [20, 4, 31], chunk_size=4) == [8]  # only 31 is new: appended at the end
+    assert store.open_map_store(path).sim.values.tolist() == [*ids, 31]
+    with pytest.raises(ValueError, match="unique; repeated: \\[3\\]"):
+        build(tmp_path / "dup.zarr", [1, 3, 3])
+
+
+def test_single_writer_store_drops_an_unfinished_last_sim(tmp_path):
+    path = tmp_path / "one.zarr"
+    maps = make_generator().draw_batch([5, 9, 2], dtype=np.float32)
+    group = store.open_sim_writer(path, NSIDE, {"generator": "test"}, expect=EXPECT)
+    assert [store.append_sim(group, s, m) for s, m in zip([5, 9], maps)] == [0, 1]
+    store._resize_sims(group, 3)  # a writer killed after growing the store, before the maps
+    group = store.open_sim_writer(path, NSIDE, {"generator": "test"}, expect=EXPECT)
+    assert group["sim"].shape == (2,)
+    store.append_sim(group, 2, maps[2])
+    ds = store.open_map_store(path, EXPECT)
+    assert ds.sim.values.tolist() == [5, 9, 2] and ds.maps.data.chunksize[0] == 1
+    np.testing.assert_array_equal(ds.maps.values, maps)
+    with pytest.raises(store.StoreMismatch, match="generator is 'test' in the store"):
+        store.open_sim_writer(path, NSIDE, {"generator": "other"}, expect=EXPECT)
+
+
 @pytest.mark.parametrize("key, value", [("nside", 32), ("lmax", 40), ("fwhm_arcmin", 60.0), ("units", "uK")])
 def test_mismatched_attributes_are_errors(tmp_path, key, value):
     path = tmp_path / "maps.zarr"
@@ -99,9 +132,9 @@ gen = test_store.make_generator()
 draw_batch = gen.draw_batch
 
 
-def slow(sims):
+def slow(sims, **kwargs):
     time.sleep(0.15)
-    return draw_batch(sims)
+    return draw_batch(sims, **kwargs)
 
 
 gen.draw_batch = slow

@@ -1,0 +1,183 @@
+"""Ingestion of look-alike FFP10 files into map stores: equality with one-by-one preparation on a
+2-process cluster, resume after SIGKILL, unreadable files, missing ids, config and CLI."""
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import healpy as hp
+import numpy as np
+import pytest
+import yaml
+import zarr
+
+from ensemble import cli, config, ingest, lookalike, readers, store
+from ensemble.prepare import prepare_e
+
+NSIDE_IN, NSIDE_OUT, NSIMS, MISSING = 64, 32, 13, 5  # 12 CMB+noise pairs: CMB 5 is missing
+PAIRS = [k for k in range(NSIMS) if k != MISSING]
+
+
+@pytest.fixture(scope="module")
+def datadir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("lookalikes")
+    lookalike.write_lookalikes(d, nside=NSIDE_IN, nsims=NSIMS, missing_cmb=(MISSING,), pipelines=("smica",),
+                               splits=False)
+    return d
+
+
+def run_config(data_dir, stores, **ingest_options) -> dict:
+    return {"source": {"name": "smica", "data_dir": str(data_dir)},
+            "ingest": {"preparation": {"nside_out": NSIDE_OUT}, "stores": {k: str(v) for k, v in stores.items()},
+                       **ingest_options},
+            "measure": {"results": "unused.zarr"}}
+
+
+def write_config(path, data) -> str:
+    path.write_text(yaml.safe_dump(data))
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def client():
+    from distributed import Client, LocalCluster
+
+    with LocalCluster(processes=True, n_workers=2, threads_per_worker=1, dashboard_address=None) as cluster, \
+            Client(cluster) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory, datadir, client):
+    """The three stores ingested once on the 2-process cluster."""
+    out = tmp_path_factory.mktemp("stores")
+    stores = {"cmb+noise": out / "maps.zarr", "cmb": out / "cmb.zarr", "noise": out / "noise.zarr"}
+    cfg = config.RunConfig.model_validate(run_config(datadir, stores))
+    reports = ingest.ingest(cfg, client, progress=False)
+    return stores, reports
+
+
+def one_by_one(datadir, sim, parts):
+    """Prepared float32 maps of ``parts`` of ``sim`` read by healpy, beam from the data file."""
+    qu = sum(hp.read_map(datadir / f"dx12_v3_smica_{part}_mc_{sim:05d}_raw.fits", field=(1, 2), dtype=np.float64)
+             for part in parts) * 1e6
+    beam = readers.read_beam(datadir / lookalike.component_map_name("smica", NSIDE_IN)).pol_beam
+    return prepare_e(qu[0], qu[1], beam_in=beam, nside_out=NSIDE_OUT).astype(np.float32)
+
+
+def test_cluster_ingestion_equals_preparing_one_by_one(datadir, built):
+    stores, reports = built
+    assert [(r.kind, r.prepared, r.bad) for r in reports] == [
+        ("cmb+noise", PAIRS, {}), ("cmb", PAIRS, {}), ("noise", list(range(NSIMS)), {})]
+    parts = {"cmb+noise": ("cmb", "noise"), "cmb": ("cmb",), "noise": ("noise",)}
+    for kind, path in stores.items():
+        ds = store.open_map_store(path, {"nside": NSIDE_OUT, "lmax": 3 * NSIDE_OUT - 1, "fwhm_arcmin": 60.0,
+                                         "units": "uK"})
+        assert ds.maps.data.chunksize[0] == 1 and ds.attrs["sim_kind"] == kind
+        np.testing.assert_array_equal(ds.sim.values, [s for s in range(NSIMS) if kind == "noise" or s != MISSING])
+        for sim in ds.sim.values:
+            np.testing.assert_array_equal(ds.maps.sel(sim=sim).values, one_by_one(datadir, sim, parts[kind]))
+    obs = readers.read_component_map(datadir / lookalike.component_map_name("smica", NSIDE_IN))
+    expect = prepare_e(obs.q, obs.u, beam_in=obs.beam, nside_out=NSIDE_OUT).astype(np.float32)
+    ds = store.open_map_store(stores["cmb+noise"])
+    np.testing.assert_array_equal(ds.observed.values, expect)
+    assert ds.attrs["ffp10_skipped"] == {"cmb": [MISSING], "noise": []} and ds.attrs["prep_niter"] == 3
+
+
+SLOW_INGEST = """
+import sys, time
+from ensemble import cli, readers
+
+read = readers.FFP10Simulations.read
+
+
+def slow(self, k, **kwargs):
+    time.sleep(0.25)
+    return read(self, k, **kwargs)
+
+
+readers.FFP10Simulations.read = slow
+sys.exit(cli.main(["ingest", {config!r}, "--scheduler", "threads", "--quiet"]))
+"""
+
+
+def test_resume_after_sigkill_prepares_only_the_rest(tmp_path, datadir, built):
+    path = tmp_path / "maps.zarr"
+    cfg_path = write_config(tmp_path / "run.yaml", run_config(datadir, {"cmb+noise": path},
+                                                               sims={"start": 0, "stop": NSIMS}))
+    proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(SLOW_INGEST.format(config=cfg_path))])
+    deadline, done = time.time() + 60, 0
+    while time.time() < deadline and proc.poll() is None:
+        if (path / "complete" / "zarr.json").exists():
+            done = int(zarr.open_array(path / "complete", mode="r")[:].sum())
+            if done >= 4:
+                break
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    group = zarr.open_group(path, mode="r")
+    sims, complete = group["sim"][:], group["complete"][:]  # a kill mid-append may leave them unequal
+    n = min(sims.size, complete.size)
+    held = sims[:n][complete[:n]]
+    assert 4 <= held.size < len(PAIRS), "the kill must land mid-run"
+    chunks = {p: os.stat(path / "maps" / "c" / str(p) / "0" / "0").st_mtime_ns for p in range(held.size)}
+    report, = ingest.ingest(config.load_config(cfg_path), progress=False)
+    assert report.prepared == [s for s in PAIRS if s not in held]  # finished sims are not redone
+    assert {p: os.stat(path / "maps" / "c" / str(p) / "0" / "0").st_mtime_ns for p in chunks} == chunks
+    a, b = zarr.open_group(path, mode="r"), zarr.open_group(built[0]["cmb+noise"], mode="r")
+    assert report.unavailable == [MISSING] and a.attrs["unavailable_sims"] == [MISSING]
+    assert sorted(a.array_keys()) == sorted(b.array_keys())
+    for name in a.array_keys():
+        np.testing.assert_array_equal(a[name][...], b[name][...], err_msg=name)
+
+
+def test_unreadable_file_fails_by_name_or_is_skipped(tmp_path, datadir, capsys):
+    data = tmp_path / "data"
+    shutil.copytree(datadir, data)
+    bad = data / readers.CMB_PATTERN.format(method="smica", k=7)
+    bad.write_bytes(bad.read_bytes()[: bad.stat().st_size // 2])  # truncated
+    path = tmp_path / "maps.zarr"
+    cfg = run_config(data, {"cmb+noise": path})
+    assert cli.main(["ingest", write_config(tmp_path / "a.yaml", cfg), "--scheduler", "threads", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "1 simulation(s) could not be read" in err and f"sim 7: FitsFormatError: {bad}" in err and "truncated" in err
+    assert store.open_map_store(path).sim.values.tolist() == [s for s in PAIRS if s != 7]  # the readable ones
+    cfg["ingest"]["skip_bad_files"] = True
+    assert cli.main(["ingest", write_config(tmp_path / "b.yaml", cfg), "--quiet"]) == 0
+    out = capsys.readouterr()
+    assert "prepared 0 now" in out.out and bad.name in out.err
+    attrs = store.open_map_store(path).attrs
+    assert list(attrs["skipped_sims"]) == ["7"] and bad.name in attrs["skipped_sims"]["7"]
+
+
+def test_config_errors_name_the_file_and_field(tmp_path, datadir):
+    good = run_config(datadir, {"cmb+noise": tmp_path / "m.zarr"})
+    cases = [
+        ({"source": {**good["source"], "colour": "blue"}}, "source: .*smica.*unexpected keyword argument 'colour'"),
+        ({"source": {"name": "nope"}}, "source: .*unknown source 'nope'"),
+        ({"ingest": {**good["ingest"], "stores": {"dust": "x.zarr"}}}, "ingest.stores.dust"),
+        ({"ingest": {**good["ingest"], "preparation": {"nside_out": 33}}}, "ingest.preparation"),
+        ({"source": {**good["source"], "kind": "cmb"}}, "source.kind"),
+        ({"generator": {"nside": 64}}, "generator: .*differs from the prepared maps"),
+    ]
+    for k, (update, match) in enumerate(cases):
+        path = write_config(tmp_path / f"c{k}.yaml", {**good, **update})
+        with pytest.raises(ValueError, match=f"(?s)config {path}: invalid.*{match}"):
+            config.load_config(path)
+    cfg = config.load_config(write_config(tmp_path / "ok.yaml", good))
+    assert cfg.measure.store == tmp_path / "m.zarr"  # measure defaults to the cmb+noise store
+    assert cfg.generator.expect() == {"nside": NSIDE_OUT, "lmax": 95, "fwhm_arcmin": 60.0, "units": "uK"}
+
+
+def test_sources_and_lookalikes_commands(tmp_path, capsys):
+    assert cli.main(["sources"]) == 0
+    rows = capsys.readouterr().out.splitlines()
+    assert rows[0].split() == ["name", "module", "description"]
+    assert any(r.split()[:2] == ["smica", "ensemble.sources"] for r in rows)
+    assert cli.main(["lookalikes", str(tmp_path), "--nside", "16", "--nsims", "3", "--missing-cmb", "1"]) == 0
+    sims = readers.FFP10Simulations(tmp_path, "smica")
+    assert sims.ids.tolist() == [0, 2] and sims.skipped == {"cmb": [1], "noise": []}

@@ -1,0 +1,75 @@
+"""`ensemble report`: every figure as a valid PNG, the summary equal to the stored inference,
+the EE spectra of the sims unbiased against the input spectrum, and the mask checked."""
+
+import json
+
+import numpy as np
+import pytest
+
+from ensemble import beams, cli, generators, powerspec, query, report
+from tests.test_query import GROUP, NSIDE, NSIM, build_store
+
+PNG = b"\x89PNG\r\n\x1a\n"
+FIGURES = ("alpha", "D", "alpha_distribution", "correlation", "spectra")
+SPECTRA_SIMS = 30
+
+
+@pytest.fixture(scope="module")
+def reported(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("report")
+    config, results = build_store(tmp)
+    out = tmp / "figures"
+    assert cli.main(["report", str(config), "--out", str(out), "--spectra-sims", str(SPECTRA_SIMS), "--quiet"]) == 0
+    return config, results, out
+
+
+def test_every_figure_is_a_png(reported):
+    *_, out = reported
+    for name in FIGURES:
+        data = (out / f"{name}.png").read_bytes()
+        assert data[:8] == PNG and len(data) > 10_000, name
+
+
+def test_summary_equals_the_inference_store(reported):
+    _, results, out = reported
+    numbers = json.loads((out / "summary.json").read_text())
+    stored = query.open_any(results, GROUP, "inference").load()  # written by `report` itself
+    assert numbers["alpha_fisher_p"] == float(stored.alpha_fisher_p)
+    assert numbers["alpha_calibrated_p"] == float(stored.alpha_calibrated_p)
+    assert numbers["D"] == float(stored.D.sel(result="value")) and numbers["D_p"] == float(stored.D.sel(result="p"))
+    assert numbers["D_median_sims"] == float(stored.D.sel(result="median"))
+    assert numbers["n_sims"] == NSIM and numbers["thresholds"] == stored.nu.values.tolist()
+    assert numbers["mask"] == "|b|>12.7" and numbers["fsky"] == stored.attrs["fsky"]
+    assert numbers["spectra"]["n_sims"] == SPECTRA_SIMS
+    text = (out / "summary.txt").read_text()
+    assert f"alpha_calibrated_p      {numbers['alpha_calibrated_p']}" in text
+
+
+def test_spectra_of_the_sims_recover_the_input_spectrum(reported):
+    config, results, _ = reported
+    mask = query.open_any(results, GROUP, "sims").attrs
+    from ensemble import masks
+
+    footprint = masks.Footprint(masks.galactic_cut(NSIDE, 12.7))
+    assert footprint.digest == mask["mask_sha256"]
+    spec = report.spectra(results.parent / "maps.zarr", footprint, nsims=SPECTRA_SIMS)
+    lmax = 3 * NSIDE - 1
+    theory = powerspec.Bins(tuple(spec.l_min.values), tuple(spec.l_max.values), dl=True).bin(
+        generators.toy_spectrum(lmax))
+    error = spec.cl_std.values / np.sqrt(SPECTRA_SIMS)
+    assert np.all(np.abs(spec.cl_mean.values - theory) < 4 * error)
+    assert np.allclose(spec.residual, (spec.data_cl - spec.cl_mean) / spec.cl_std)
+    # without the beam removed the high bands would be far too low
+    assert beams.gaussian_beam(120.0, lmax, spin=2)[int(spec.l_max[-1])] ** 2 < 0.5
+
+
+def test_report_of_a_store_without_maps_or_config(reported, tmp_path, capsys):
+    _, results, _ = reported
+    out = tmp_path / "bare"
+    assert cli.main(["report", str(results), "--out", str(out), "--quiet"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        [f"{n}.png" for n in FIGURES if n != "spectra"] + ["summary.json", "summary.txt"])
+    assert "spectra" not in json.loads((out / "summary.json").read_text())
+    code = cli.main(["report", str(results), "--out", str(out), "--maps", str(results.parent / "maps.zarr"),
+                     "--galactic-cut", "20", "--quiet"])
+    assert code == 2 and "is not the mask of the results" in capsys.readouterr().err
