@@ -190,12 +190,15 @@ def read_healpix(path, wanted, *, hdu: int | None = None, convert_units: bool = 
             value = _keyword(hdul, hdu, key)
             if value is not None and str(value).strip().upper() != ok:
                 raise FitsFormatError(f"{where}: keyword {key} = {value!r}, expected {ok!r} (full-sky HEALPix map)")
-        try:
-            cols = [np.asarray(table.data.field(i)).ravel() for i in idx]
-        except Exception as exc:  # noqa: BLE001
-            raise FitsFormatError(f"{where}: cannot read columns {[names[i] for i in idx]} "
-                                  f"({type(exc).__name__}: {exc}); truncated file?") from exc
-        npix = cols[0].size
+        def column(i):
+            try:
+                return np.asarray(table.data.field(i), dtype=np.float64).ravel()
+            except Exception as exc:  # noqa: BLE001
+                raise FitsFormatError(f"{where}: cannot read column {names[i]} "
+                                      f"({type(exc).__name__}: {exc}); truncated file?") from exc
+
+        first_col = column(idx[0])
+        npix = first_col.size
         nside_key = _keyword(hdul, hdu, "NSIDE")
         try:
             nside = sphere.npix_to_nside(npix)
@@ -217,20 +220,23 @@ def read_healpix(path, wanted, *, hdu: int | None = None, convert_units: bool = 
             factors.append(unit_factor(unit, f"{where} column {names[i]} (TUNIT{i + 1})") if convert_units else 1.0)
             units.append(unit)
         polcconv = _keyword(hdul, hdu, "POLCCONV")
+        # one column at a time: peak memory is the output plus one column
         maps = np.empty((len(idx), npix))
-        for k, col in enumerate(cols):
-            maps[k] = col
-    bad = ~np.isfinite(maps) | (np.abs(maps) >= 1e30)  # UNSEEN = BAD_DATA = -1.6375e30
-    nbad = bad.sum(axis=1)
-    if nbad.any() and not allow_unseen:
-        k = int(np.argmax(nbad))
-        raise FitsFormatError(f"{where}: {int(nbad[k])} UNSEEN/NaN pixel(s) in column {names[idx[k]]} "
-                              f"(UNSEEN = {UNSEEN:g}); pass allow_unseen=True to mask them")
-    maps[bad] = 0.0
-    maps *= np.asarray(factors)[:, None]
-    bad_any = bad.any(axis=0)
+        bad_any = np.zeros(npix, bool)
+        for k, i in enumerate(idx):
+            col = first_col if k == 0 else column(i)
+            bad = ~np.isfinite(col) | (np.abs(col) >= 1e30)  # UNSEEN = BAD_DATA = -1.6375e30
+            if bad.any():
+                if not allow_unseen:
+                    raise FitsFormatError(f"{where}: {int(bad.sum())} UNSEEN/NaN pixel(s) in column {names[i]} "
+                                          f"(UNSEEN = {UNSEEN:g}); pass allow_unseen=True to mask them")
+                col[bad] = 0.0
+                bad_any |= bad
+            col *= factors[k]
+            maps[k] = nest_to_ring(col) if ordering == "NESTED" else col
+            del col
+        first_col = None
     if ordering == "NESTED":
-        maps = nest_to_ring(maps)
         bad_any = nest_to_ring(bad_any)
     attrs = {"file": str(path), "hdu": hdu, "columns": [names[i] for i in idx], "columns_by": how,
              "ordering_in": ordering, "nside_in": nside, "units_in": units,
