@@ -35,6 +35,13 @@ def test_derivatives_agree_with_healpy():
     np.testing.assert_allclose(ours, np.array(hp.alm2map_der1(alm, nside)), rtol=0, atol=1e-10 * np.abs(ours).max())
 
 
+def test_batch_synthesis_equals_single_maps():
+    alms = [hp.synalm(np.ones(48), lmax=47, new=True) for _ in range(3)]
+    batch = sphere.synthesis_with_derivatives(np.array(alms), 16)
+    for k, alm in enumerate(alms):
+        np.testing.assert_array_equal(batch[k], sphere.synthesis_with_derivatives(alm, 16))
+
+
 @pytest.mark.parametrize("spin", [0, 2])
 def test_map2alm_agrees_with_healpy(spin):
     nside, lmax = 32, 95
