@@ -62,7 +62,7 @@ def transforms(gen, nsim: int, threads: int) -> float:
     chunks = [range(lo, min(lo + CHUNK, nsim)) for lo in range(0, nsim, CHUNK)]
     start = time.perf_counter()
     with ThreadPoolExecutor(threads) as pool:
-        list(pool.map(lambda sims: gen.draw_batch(sims).astype(np.float32), chunks))
+        list(pool.map(lambda sims: gen.draw_batch(sims, dtype=np.float32), chunks))
     return (time.perf_counter() - start) / nsim * 1e3
 
 

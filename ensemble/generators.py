@@ -75,12 +75,12 @@ class MapGenerator:
         return synthesis_with_derivatives(self.alm(sim), self.nside)
 
     def draw_batch(self, sims, dtype=np.float64) -> np.ndarray:
-        """Maps ``(len(sims), 3, npix)`` in ``dtype`` (computed in float64, then cast)."""
-        sims = list(sims)
-        out = np.empty((len(sims), 3, 12 * self.nside**2), dtype=dtype)
-        for k, sim in enumerate(sims):
-            out[k] = self.draw(sim)
-        return out
+        """Maps ``(len(sims), 3, npix)`` in ``dtype`` (computed in float64, then cast), written
+        into one array with one scratch buffer for the whole batch."""
+        from .sphere import synthesis_with_derivatives
+
+        alms = np.stack([self.alm(s) for s in sims])
+        return synthesis_with_derivatives(alms, self.nside, dtype=dtype).reshape(len(alms), 3, -1)
 
     def attrs(self) -> dict:
         return {"generator": type(self).__name__, "nside": self.nside, "lmax": self.lmax,
