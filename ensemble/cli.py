@@ -286,6 +286,47 @@ def _lookalikes(args) -> int:
     return 0
 
 
+def _sensitivity(args) -> int:
+    import json
+    from pathlib import Path
+
+    from . import masks, plots, sensitivity, statistics, store
+
+    nside = args.nside
+    if args.dust:
+        signal = sensitivity.dust_template_maps(args.dust, nside, args.fwhm_arcmin, args.dust_fwhm_arcmin)
+        source = f"dust template {args.dust}"
+    else:
+        rng = np.random.default_rng([args.seed, 0])
+        signal = sensitivity.smooth_to_maps(sensitivity.synthetic_dust_alm(nside, rng, args.anisotropy), nside,
+                                            args.fwhm_arcmin)
+        source = f"synthetic dust-like nSI map (anisotropy {args.anisotropy:g})"
+    cut = {"threshold": args.std_threshold} if args.std_threshold is not None else {"fsky": args.fsky}
+    mask = sensitivity.std_mask(signal[0], 16, **cut)
+    footprint = masks.Footprint(mask, name=f"dust std mask ({', '.join(f'{k} {v:g}' for k, v in cut.items())})")
+    study = sensitivity.SensitivityStudy(
+        signal, footprint, statistics.Thresholds.uniform(-2, 2, args.thresholds), gammas=tuple(args.gamma),
+        nsims=args.nsims, fwhm_arcmin=args.fwhm_arcmin, root_seed=args.seed)
+    result = study.run(progress=not args.quiet).assign_attrs(signal=source)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    store.write_dataset(result, out / "sensitivity.zarr")
+    for name, ax in plots.sensitivity_figures(result).items():
+        plots.save(ax, out / f"{name}.png")
+    rows = [{"gamma": float(g), "alpha_fisher_p": float(result.alpha_fisher_p.sel(gamma=g)),
+             "alpha_calibrated_p": float(result.alpha_calibrated_p.sel(gamma=g)),
+             "D": float(result.D.sel(gamma=g, result="value")), "D_p": float(result.D.sel(gamma=g, result="p"))}
+            for g in result.gamma.values]
+    (out / "summary.json").write_text(json.dumps({"signal": source, "fsky": footprint.fsky, "nsims": args.nsims,
+                                                  "rows": rows}, indent=2))
+    print(f"{source}; mask f_sky {footprint.fsky:.3f}; {args.nsims} SI simulations per gamma")
+    print(f"{'gamma':>8} {'alpha Fisher p':>15} {'calibrated p':>13} {'D':>8} {'D p':>8}")
+    for r in rows:
+        print(f"{r['gamma']:8g} {r['alpha_fisher_p']:15.3g} {r['alpha_calibrated_p']:13.3g} {r['D']:8.3f} {r['D_p']:8.3g}")
+    print(f"written: {out}/sensitivity.zarr, sensitivity_*.png, summary.json")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ensemble", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -343,6 +384,22 @@ def build_parser() -> argparse.ArgumentParser:
     lookalikes.add_argument("--missing-cmb", nargs="*", type=int, default=[], help="CMB ids left out (as FFP10's 970)")
     lookalikes.add_argument("--seed", type=int, default=0)
     lookalikes.set_defaults(func=_lookalikes)
+    sens = sub.add_parser("sensitivity", help="the toy nSI study: an nSI map plus SI noise at several gamma "
+                          "against SI simulations of its spectrum")
+    sens.add_argument("--dust", help="FFP10 353 GHz dust Q/U file (default: a synthetic dust-like nSI map)")
+    sens.add_argument("--dust-fwhm-arcmin", type=float, default=5.0, help="beam of the dust file")
+    sens.add_argument("--anisotropy", type=float, default=0.1, help="strength of the synthetic map's alignment")
+    sens.add_argument("--nside", type=int, default=128)
+    sens.add_argument("--fwhm-arcmin", type=float, default=60.0)
+    sens.add_argument("--gamma", type=float, nargs="+", default=[float("inf"), 2.0, 1.0, 0.5])
+    sens.add_argument("--nsims", type=int, default=1000)
+    sens.add_argument("--thresholds", type=int, default=33)
+    sens.add_argument("--fsky", type=float, default=0.6, help="keep the quietest fraction of Nside-16 superpixels")
+    sens.add_argument("--std-threshold", type=float, help="or keep superpixels with std below this (map units, e.g. 6 uK)")
+    sens.add_argument("--seed", type=int, default=2026)
+    sens.add_argument("--out", default="sensitivity")
+    sens.add_argument("--quiet", action="store_true")
+    sens.set_defaults(func=_sensitivity)
     return parser
 
 

@@ -96,6 +96,41 @@ def spectra_figure(spectra: xr.Dataset, label: str = "data"):
     return top
 
 
+def sensitivity_figures(study: xr.Dataset) -> dict:
+    """The toy-nSI figures: α per γ (one panel each), D of the noisy maps against the SI
+    simulations' histograms, and the noisy maps' spectra. Returns ``{name: axes}``."""
+    gammas = study.gamma.values
+    ncol = 2
+    nrow = int(np.ceil(len(gammas) / ncol))
+    fig, axes = plt.subplots(nrow, ncol, figsize=(10, 3.6 * nrow), squeeze=False)
+    for ax, gamma in zip(axes.flat, gammas):
+        alpha_figure(study.sel(gamma=gamma), ax=ax, label="nSI map + noise")
+        name = "no noise" if np.isinf(gamma) else rf"$\gamma$ = {gamma:g}"
+        ax.set_title(f"{name}: {ax.get_title()}", fontsize=9)
+    for ax in axes.flat[len(gammas):]:
+        ax.set_visible(False)
+    d_ax = plt.subplots(figsize=(6, 4))[1]
+    for k, gamma in enumerate(gammas):
+        color = f"C{k}"
+        name = "no noise" if np.isinf(gamma) else rf"$\gamma$ = {gamma:g}"
+        d_ax.hist(study.D_sims.sel(gamma=gamma).values, bins=30, color=color, alpha=0.4)
+        value, p = (float(study.D.sel(gamma=gamma, result=r)) for r in ("value", "p"))
+        d_ax.axvline(value, color=color, ls="--", label=f"{name}: D = {value:.3f}, p = {p:.3g}")
+    d_ax.set_xlabel(r"$\mathcal{D}$")
+    d_ax.set_ylabel("SI simulations")
+    d_ax.legend(fontsize=8)
+    cl_ax = plt.subplots(figsize=(6, 4))[1]
+    ell = np.arange(study.sizes["ell"])
+    for k, gamma in enumerate(gammas):
+        cl = study.cl.sel(gamma=gamma).values
+        cl_ax.semilogy(ell[2:], (ell * (ell + 1) * cl / (2 * np.pi))[2:], color=f"C{k}",
+                       label="no noise" if np.isinf(gamma) else rf"$\gamma$ = {gamma:g}")
+    cl_ax.set_xlabel(r"$\ell$")
+    cl_ax.set_ylabel(r"$\ell(\ell+1)C_\ell/2\pi$ (map units$^2$)")
+    cl_ax.legend(fontsize=8)
+    return {"sensitivity_alpha": axes.flat[0], "sensitivity_D": d_ax, "sensitivity_spectra": cl_ax}
+
+
 def save(ax, path: str | Path) -> Path:
     """Write the figure holding ``ax`` to ``path`` (PNG or PDF) and close it."""
     path = Path(path)

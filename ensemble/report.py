@@ -61,12 +61,10 @@ def infer_store(results, group: str | None = None, *, estimator: str = "add-one"
     options = {"estimator": estimator, "limits": limits, "nu_range": tuple(nu_range), "beta": beta}
     ds = inference_graph(observed, sims, **options).compute()
     ds.attrs = _attrs(ds, observed, f"{results}/{group}", options, config)
-    text = np.dtypes.StringDType()
-    ds = ds.assign_coords({k: ds[k].astype(text) for k in ds.coords if ds[k].dtype.kind == "U"})
     root = Path(results) / group
     tmp = root / f".inference-tmp-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
-    ds.to_zarr(results, group=f"{group}/{tmp.name}", mode="w", consolidated=False, zarr_format=3)
+    store.write_dataset(ds, results, group=f"{group}/{tmp.name}")
     shutil.rmtree(root / "inference", ignore_errors=True)
     os.rename(tmp, root / "inference")
     return query.open_any(results, group, "inference")

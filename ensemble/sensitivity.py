@@ -60,6 +60,20 @@ def smooth_to_maps(alm: np.ndarray, nside: int, fwhm_arcmin: float = 60.0, band:
     return sphere.synthesis_with_derivatives(sphere.almxfl(alm, fl), nside)
 
 
+def dust_template_maps(path, nside: int = 128, fwhm_arcmin: float = 60.0, fwhm_in_arcmin: float = 5.0,
+                       band: tuple[int, int] = (35, 40)) -> np.ndarray:
+    """The FFP10 353 GHz dust E map ``(3, npix)`` (μK) from its Q/U file: input beam and pixel
+    window removed, band-passed, ``fwhm_arcmin`` Gaussian, Nside ``nside``."""
+    from .prepare import PreparationConfig, analyse_e, e_transfer, prepare_alm
+    from .readers import read_dust
+
+    maps = read_dust(path)
+    config = PreparationConfig(nside_out=nside, fwhm_out_arcmin=fwhm_arcmin)
+    beam_in = beams.gaussian_beam(fwhm_in_arcmin, config.ell_max, spin=2)
+    transfer = e_transfer(beam_in, maps.nside, config) * bandpass(config.ell_max, *band)
+    return prepare_alm(analyse_e(maps.q, maps.u, config.ell_max, config.niter), transfer, nside)
+
+
 def std_mask(field: np.ndarray, nside_coarse: int = 16, threshold: float | None = None,
              fsky: float | None = None) -> np.ndarray:
     """Bool mask ``(npix,)`` keeping the Nside-``nside_coarse`` superpixels whose std of
@@ -124,9 +138,10 @@ class SensitivityStudy:
                 parts.append(statistics.measure(batch, self.footprint, self.thresholds, directions_nside=None))
             sims = xr.concat(parts, "sim")
             observed = statistics.measure(noisy, self.footprint, self.thresholds, directions_nside=None)
-            rows.append(inference.infer(observed, sims, beta=False).drop_vars("nsim"))
+            rows.append(inference.infer(observed, sims, beta=False).assign(D_sims=sims.D.drop_vars("sim")))
         out = xr.concat(rows, "gamma", coords="minimal", compat="override").assign_coords(gamma=list(self.gammas))
-        out["cl"] = xr.DataArray(np.array(spectra), dims=("gamma", "ell"))
+        out["cl"] = xr.DataArray(np.array(spectra), dims=("gamma", "ell"),
+                                 attrs={"long_name": "MASTER EE spectrum of the noisy map (beam included)"})
         return out.assign_attrs(
             nsim=self.nsims, fwhm_arcmin=self.fwhm_arcmin, apodization_deg=self.apodization_deg,
             noise="white, smoothed by the same beam", **self.footprint.attrs(),

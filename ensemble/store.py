@@ -66,6 +66,13 @@ def _json(attrs: dict) -> dict:
     return {k: (v.item() if isinstance(v, np.generic) else v) for k, v in attrs.items()}
 
 
+def write_dataset(ds: xr.Dataset, path, group: str | None = None) -> None:
+    """Write (replace) a Dataset as zarr v3, string coordinates as variable-length strings."""
+    text = np.dtypes.StringDType()
+    ds = ds.assign_coords({k: ds[k].astype(text) for k in ds.coords if ds[k].dtype.kind == "U"})
+    ds.to_zarr(path, group=group, mode="w", consolidated=False, zarr_format=3)
+
+
 def _fill(dtype) -> object:
     kind = np.dtype(dtype).kind
     return {"f": np.nan, "b": False, "i": 0, "u": 0}.get(kind)

@@ -49,3 +49,21 @@ def test_noise_dilutes_the_anisotropy(study):
     # the SI simulations share the noisy map's spectrum: their median trace matches the map's
     ratio = out.trace.sel(result="value") / out.trace.sel(result="median")
     assert float(np.abs(ratio.sel(gamma=0.5) - 1).mean()) < 0.1
+
+
+def test_command_writes_results_figures_and_summary(tmp_path):
+    import json
+
+    import xarray as xr
+
+    from ensemble import cli
+
+    out = tmp_path / "sens"
+    assert cli.main(["sensitivity", "--nside", "32", "--nsims", "20", "--thresholds", "11", "--gamma", "inf", "1",
+                     "--out", str(out), "--quiet"]) == 0
+    stored = xr.open_zarr(out / "sensitivity.zarr")
+    summary = json.loads((out / "summary.json").read_text())
+    assert [r["gamma"] for r in summary["rows"]] == [float("inf"), 1.0]
+    np.testing.assert_array_equal([r["D_p"] for r in summary["rows"]], stored.D.sel(result="p").values)
+    for name in ("sensitivity_alpha", "sensitivity_D", "sensitivity_spectra"):
+        assert (out / f"{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
