@@ -290,7 +290,7 @@ def _sensitivity(args) -> int:
     import json
     from pathlib import Path
 
-    from . import masks, plots, sensitivity, statistics, store
+    from . import generators, masks, plots, sensitivity, statistics, store
 
     nside = args.nside
     if args.dust:
@@ -313,6 +313,12 @@ def _sensitivity(args) -> int:
     store.write_dataset(result, out / "sensitivity.zarr")
     for name, ax in plots.sensitivity_figures(result).items():
         plots.save(ax, out / f"{name}.png")
+    panels = {}
+    for gamma, cl in zip(result.gamma.values, result.cl.values):
+        label = "no noise" if np.isinf(gamma) else f"gamma = {gamma:g}"
+        panels[f"nSI map + noise, {label}"] = study.noisy_map(gamma, study.noise())[0]
+        panels[f"SI simulation, {label}"] = generators.GaussianSI(cl, nside, root_seed=args.seed).draw(0)[0]
+    plots.save(plots.sky_figure(panels, footprint.mask), out / "sensitivity_maps.png")
     rows = [{"gamma": float(g), "alpha_fisher_p": float(result.alpha_fisher_p.sel(gamma=g)),
              "alpha_calibrated_p": float(result.alpha_calibrated_p.sel(gamma=g)),
              "D": float(result.D.sel(gamma=g, result="value")), "D_p": float(result.D.sel(gamma=g, result="p"))}
@@ -323,7 +329,7 @@ def _sensitivity(args) -> int:
     print(f"{'gamma':>8} {'alpha Fisher p':>15} {'calibrated p':>13} {'D':>8} {'D p':>8}")
     for r in rows:
         print(f"{r['gamma']:8g} {r['alpha_fisher_p']:15.3g} {r['alpha_calibrated_p']:13.3g} {r['D']:8.3f} {r['D_p']:8.3g}")
-    print(f"written: {out}/sensitivity.zarr, sensitivity_*.png, summary.json")
+    print(f"written: {out}/sensitivity.zarr, sensitivity_{{alpha,D,spectra,maps}}.png, summary.json")
     return 0
 
 

@@ -131,6 +131,20 @@ def sensitivity_figures(study: xr.Dataset) -> dict:
     return {"sensitivity_alpha": axes.flat[0], "sensitivity_D": d_ax, "sensitivity_spectra": cl_ax}
 
 
+def sky_figure(maps: dict, mask: np.ndarray | None = None, ncol: int = 2, unit: str = ""):
+    """Mollweide views of RING maps ``{title: (npix,)}`` (masked pixels grey), ``ncol`` per row.
+    Returns the axes of the first panel."""
+    import healpy as hp
+
+    nrow = int(np.ceil(len(maps) / ncol))
+    fig = plt.figure(figsize=(5 * ncol, 3.5 * nrow))
+    for k, (title, values) in enumerate(maps.items()):
+        shown = np.where(mask, values, hp.UNSEEN) if mask is not None else values
+        hp.mollview(shown, fig=fig.number, sub=(nrow, ncol, k + 1), title=title, unit=unit, cbar=True,
+                    badcolor="lightgrey", notext=True)
+    return fig.axes[0]
+
+
 def save(ax, path: str | Path) -> Path:
     """Write the figure holding ``ax`` to ``path`` (PNG or PDF) and close it."""
     path = Path(path)
