@@ -172,6 +172,9 @@ def write_report(results, group: str | None, out, *, maps=None, footprint=None, 
         _check_mask(footprint, result)
         spec = spectra(maps, footprint, nsims=spectra_sims, apodization_deg=apodization_deg)
         figures["spectra"] = plots.spectra_figure(spec)
+    if footprint is not None:
+        title = f"mask {footprint.name}: f_sky = {footprint.fsky:.3f}"
+        figures["mask"] = plots.sky_figure({title: footprint.mask.astype(np.float64)}, ncol=1)
     written = [plots.save(ax, out / f"{name}.png") for name, ax in figures.items()]
     numbers = summary(result, spec)
     (out / "summary.json").write_text(json.dumps(numbers, indent=1) + "\n")
