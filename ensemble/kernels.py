@@ -34,6 +34,16 @@ def _invalid(a, b, c):
 
 
 @numba.njit(nogil=True, cache=True)
+def count_invalid(values):
+    """Number of NaN, infinite or UNSEEN entries of a 1-D array (no temporaries)."""
+    n = 0
+    for x in values:
+        if not abs(x) < BAD_LIMIT:
+            n += 1
+    return n
+
+
+@numba.njit(nogil=True, cache=True)
 def masked_moments(u, runs):
     """Mean and std (ddof 0) of ``u`` over the pixel runs, in one float64 pass on values
     shifted by the first one (no cancellation for fields whose offset exceeds their std)."""

@@ -92,8 +92,19 @@ def analyse_e(q: np.ndarray, u: np.ndarray, lmax: int, niter: int = 3, nthreads:
     if q.shape != u.shape or q.ndim != 1:
         raise ValueError(f"Q and U must be 1-D maps of one size, got shapes {q.shape} and {u.shape}")
     check_nside(q.size, "Q/U maps")
-    check_finite(np.stack([q, u]), "Q/U maps")
-    return sphere.map2alm(np.stack([q, u]), lmax, spin=2, niter=niter, nthreads=nthreads)[0]
+    qu = _stacked(q, u)
+    check_finite(qu, "Q/U maps")
+    return sphere.map2alm(qu, lmax, spin=2, niter=niter, nthreads=nthreads)[0]
+
+
+def _stacked(q: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """``(2, npix)`` float64 Q, U: a view when u follows q in memory (as the readers return
+    them), else a copy. At Nside 2048 this saves 800 MB per map."""
+    if q.dtype == u.dtype == np.float64 and q.flags.c_contiguous and u.flags.c_contiguous:
+        if u.__array_interface__["data"][0] == q.__array_interface__["data"][0] + q.nbytes:
+            return np.lib.stride_tricks.as_strided(q, shape=(2, q.size), strides=(q.nbytes, q.itemsize),
+                                                   writeable=False)
+    return np.stack([q, u]).astype(np.float64, copy=False)
 
 
 def prepare_alm(e_alm: np.ndarray, transfer: np.ndarray, nside_out: int, nthreads: int = 1) -> np.ndarray:

@@ -39,7 +39,8 @@ import numpy as np
 
 from . import sphere
 from .beams import gaussian_beam
-from .validation import UNSEEN
+from .kernels import count_invalid
+from .validation import UNSEEN, bad_pixels
 
 __all__ = [
     "FitsFormatError", "PlanckFormatWarning", "HealpixMaps", "StokesMaps", "BeamTransfer",
@@ -117,23 +118,27 @@ def _table_index(hdul, path, hdu) -> int:
     raise FitsFormatError(f"{path}: no HEALPix binary table (expected an HDU with PIXTYPE='HEALPIX' and ORDERING)")
 
 
+def _reorder(maps: np.ndarray, scheme: str, convert: str) -> np.ndarray:
+    """Reorder ``(..., npix)`` maps, converting pixel indices in blocks (bounded memory)."""
+    maps = np.asarray(maps)
+    npix = maps.shape[-1]
+    base = ducc0.healpix.Healpix_Base(sphere.npix_to_nside(npix), scheme)
+    out = np.empty_like(maps)
+    step = 1 << 20
+    for lo in range(0, npix, step):
+        hi = min(lo + step, npix)
+        out[..., getattr(base, convert)(np.arange(lo, hi, dtype=np.int64))] = maps[..., lo:hi]
+    return out
+
+
 def nest_to_ring(maps: np.ndarray) -> np.ndarray:
     """NESTED → RING reordering of ``(..., npix)`` maps (ducc0's nest2ring)."""
-    maps = np.asarray(maps)
-    nside = sphere.npix_to_nside(maps.shape[-1])
-    ring = ducc0.healpix.Healpix_Base(nside, "NEST").nest2ring(np.arange(maps.shape[-1], dtype=np.int64))
-    out = np.empty_like(maps)
-    out[..., ring] = maps
-    return out
+    return _reorder(maps, "NEST", "nest2ring")
 
 
 def ring_to_nest(maps: np.ndarray) -> np.ndarray:
     """RING → NESTED reordering of ``(..., npix)`` maps."""
-    nside = sphere.npix_to_nside(maps.shape[-1])
-    nest = ducc0.healpix.Healpix_Base(nside, "RING").ring2nest(np.arange(maps.shape[-1], dtype=np.int64))
-    out = np.empty_like(maps)
-    out[..., nest] = maps
-    return out
+    return _reorder(maps, "RING", "ring2nest")
 
 
 @dataclass
@@ -190,9 +195,10 @@ def read_healpix(path, wanted, *, hdu: int | None = None, convert_units: bool = 
             value = _keyword(hdul, hdu, key)
             if value is not None and str(value).strip().upper() != ok:
                 raise FitsFormatError(f"{where}: keyword {key} = {value!r}, expected {ok!r} (full-sky HEALPix map)")
-        def column(i):
+        def column(i):  # in the file's precision, native byte order
             try:
-                return np.asarray(table.data.field(i), dtype=np.float64).ravel()
+                raw = table.data.field(i)
+                return np.asarray(raw, dtype=raw.dtype.newbyteorder("=")).ravel()
             except Exception as exc:  # noqa: BLE001
                 raise FitsFormatError(f"{where}: cannot read column {names[i]} "
                                       f"({type(exc).__name__}: {exc}); truncated file?") from exc
@@ -225,15 +231,14 @@ def read_healpix(path, wanted, *, hdu: int | None = None, convert_units: bool = 
         bad_any = np.zeros(npix, bool)
         for k, i in enumerate(idx):
             col = first_col if k == 0 else column(i)
-            bad = ~np.isfinite(col) | (np.abs(col) >= 1e30)  # UNSEEN = BAD_DATA = -1.6375e30
-            if bad.any():
+            if count_invalid(col):  # UNSEEN = BAD_DATA = -1.6375e30, NaN, inf
+                bad = bad_pixels(col)
                 if not allow_unseen:
                     raise FitsFormatError(f"{where}: {int(bad.sum())} UNSEEN/NaN pixel(s) in column {names[i]} "
                                           f"(UNSEEN = {UNSEEN:g}); pass allow_unseen=True to mask them")
                 col[bad] = 0.0
                 bad_any |= bad
-            col *= factors[k]
-            maps[k] = nest_to_ring(col) if ordering == "NESTED" else col
+            np.multiply(nest_to_ring(col) if ordering == "NESTED" else col, factors[k], out=maps[k], dtype=np.float64)
             del col
         first_col = None
     if ordering == "NESTED":
@@ -317,7 +322,8 @@ def read_qu(path, *, intensity: bool = False, hdu: int | None = None, allow_unse
     read = read_healpix(path, wanted, hdu=hdu, allow_unseen=allow_unseen, assume_units=assume_units,
                         expect_nside=expect_nside)
     sign, conv = _polcconv(read.attrs["polcconv_in"], f"{path} HDU {read.attrs['hdu']}")
-    q, u = read.maps[-2], read.maps[-1] * sign
+    read.maps[-1] *= sign
+    q, u = read.maps[-2], read.maps[-1]
     return StokesMaps(q, u, read.nside, i=read.maps[0] if intensity else None, bad=read.bad,
                       attrs={**read.attrs, "polcconv": conv})
 

@@ -157,7 +157,8 @@ def map2alm(maps: np.ndarray, lmax: int, spin: int = 0, niter: int = 3, nthreads
     nside = npix_to_nside(maps2.shape[-1])
     geom = ring_info(nside)
     weight = 4 * np.pi / maps2.shape[-1]
-    b = ducc0.sht.adjoint_synthesis(map=maps2 * weight, lmax=lmax, spin=spin, nthreads=nthreads, **geom)
+    b = ducc0.sht.adjoint_synthesis(map=maps2, lmax=lmax, spin=spin, nthreads=nthreads, **geom)
+    b *= weight
     alm = b.copy()
     nphi = geom["nphi"]
     fft = np.flatnonzero(nphi < 2 * lmax + 2)
