@@ -119,7 +119,7 @@ def main() -> None:
     print(f"  naive / pipeline (threads)                       {rows['naive healpy + numpy loop (1 thread)'] / threads:7.2f}x")
     print(f"  pipeline (threads) / transforms alone (2 threads) {threads / rows['transforms alone (2 threads)']:6.2f}x")
     rss, traced, ms = peak_memory(args.memory_nsim)
-    print(f"  streaming {args.memory_nsim} sims: peak RSS {rss:.0f} MB, peak allocations {traced:.0f} MB ({ms:.2f} ms/sim; "
+    print(f"  streaming {args.memory_nsim} sims: peak RSS {rss:.0f} MB, peak allocations {traced:.0f} MB ({ms:.2f} ms/sim under tracemalloc; "
           f"the maps alone would be {args.memory_nsim * 3 * 12 * NSIDE**2 * 4 / 2**20:.0f} MB)")
 
 
