@@ -17,7 +17,6 @@ import numba
 import numpy as np
 
 TENSOR_COMPONENTS = ("a", "b", "c")
-D_COMPONENTS = ("xx", "yy", "zz", "xy", "xz", "yz")
 
 
 BAD_LIMIT = 1e30  # |value| at or above this (or NaN) is UNSEEN/invalid
