@@ -150,7 +150,8 @@ def save(ax, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig = ax.figure
-    fig.tight_layout()
+    if all(a.get_subplotspec() is not None for a in fig.axes):  # not the healpy Mollweide views
+        fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path

@@ -25,7 +25,7 @@ def reference_statistics(maps, mask, nu, dnu, weights):
     alpha = np.empty(len(nu))
     for i, (a, b, c) in enumerate(tensor):
         lam = np.linalg.eigvalsh(np.array([[a, -c], [-c, b]]))
-        alpha[i] = lam[0] / lam[1]
+        alpha[i] = lam[0] / lam[1] if counts[i] else np.nan
     theta, phi = hp.pix2ang(hp.npix2nside(npix), np.flatnonzero(mask))
     e_theta = np.stack([np.cos(theta) * np.cos(phi), np.cos(theta) * np.sin(phi), -np.sin(theta)], -1)
     e_phi = np.stack([-np.sin(phi), np.cos(phi), np.zeros_like(phi)], -1)

@@ -61,7 +61,7 @@ def test_command_writes_results_figures_and_summary(tmp_path):
     out = tmp_path / "sens"
     assert cli.main(["sensitivity", "--nside", "32", "--nsims", "20", "--thresholds", "11", "--gamma", "inf", "1",
                      "--out", str(out), "--quiet"]) == 0
-    stored = xr.open_zarr(out / "sensitivity.zarr")
+    stored = xr.open_zarr(out / "sensitivity.zarr", consolidated=False)
     summary = json.loads((out / "summary.json").read_text())
     assert [r["gamma"] for r in summary["rows"]] == [float("inf"), 1.0]
     np.testing.assert_array_equal([r["D_p"] for r in summary["rows"]], stored.D.sel(result="p").values)
