@@ -96,6 +96,29 @@ def _open(path):
         hdul.close()
 
 
+def _read_column(path, table, i: int, block_bytes: int = 1 << 24) -> np.ndarray:
+    """Column ``i`` of a binary table HDU as a native 1-D array, read from the file in row
+    blocks (memory: the column plus one block, not the whole table as a memory map would)."""
+    col = table.columns[i]
+    fmt, offset = table.columns.dtype.fields[col.name][:2]
+    if col.bscale not in (None, 1) or col.bzero not in (None, 0) or fmt.kind != "f":
+        raw = table.data.field(i)
+        return np.asarray(raw, dtype=raw.dtype.newbyteorder("=")).ravel()
+    row_bytes, nrows = int(table.header["NAXIS1"]), int(table.header["NAXIS2"])
+    disk = np.dtype({"names": ["v"], "formats": [fmt.newbyteorder(">")], "offsets": [offset], "itemsize": row_bytes})
+    out = np.empty((nrows, *fmt.shape), dtype=fmt.base.newbyteorder("="))
+    step = max(1, block_bytes // row_bytes)
+    with open(path, "rb") as f:
+        f.seek(table._data_offset)
+        for lo in range(0, nrows, step):
+            n = min(step, nrows - lo)
+            buf = f.read(n * row_bytes)
+            if len(buf) < n * row_bytes:
+                raise EOFError(f"file ends at row {lo + len(buf) // row_bytes} of {nrows}")
+            out[lo:lo + n] = np.frombuffer(buf, dtype=disk, count=n)["v"]
+    return out.ravel()
+
+
 def _keyword(hdul, hdu: int, key: str):
     """A header keyword from the table HDU, else from the primary header (None if absent)."""
     for h in (hdul[hdu].header, hdul[0].header):
@@ -118,16 +141,19 @@ def _table_index(hdul, path, hdu) -> int:
     raise FitsFormatError(f"{path}: no HEALPix binary table (expected an HDU with PIXTYPE='HEALPIX' and ORDERING)")
 
 
-def _reorder(maps: np.ndarray, scheme: str, convert: str) -> np.ndarray:
-    """Reorder ``(..., npix)`` maps, converting pixel indices in blocks (bounded memory)."""
+def _reorder(maps: np.ndarray, scheme: str, convert: str, out: np.ndarray | None = None,
+             scale: float = 1.0) -> np.ndarray:
+    """Reorder ``(..., npix)`` maps (times ``scale``) into ``out``, converting pixel indices in
+    blocks (bounded memory)."""
     maps = np.asarray(maps)
     npix = maps.shape[-1]
     base = ducc0.healpix.Healpix_Base(sphere.npix_to_nside(npix), scheme)
-    out = np.empty_like(maps)
+    out = np.empty_like(maps) if out is None else out
     step = 1 << 20
     for lo in range(0, npix, step):
         hi = min(lo + step, npix)
-        out[..., getattr(base, convert)(np.arange(lo, hi, dtype=np.int64))] = maps[..., lo:hi]
+        block = maps[..., lo:hi] if scale == 1.0 else maps[..., lo:hi] * np.float64(scale)
+        out[..., getattr(base, convert)(np.arange(lo, hi, dtype=np.int64))] = block
     return out
 
 
@@ -197,8 +223,7 @@ def read_healpix(path, wanted, *, hdu: int | None = None, convert_units: bool = 
                 raise FitsFormatError(f"{where}: keyword {key} = {value!r}, expected {ok!r} (full-sky HEALPix map)")
         def column(i):  # in the file's precision, native byte order
             try:
-                raw = table.data.field(i)
-                return np.asarray(raw, dtype=raw.dtype.newbyteorder("=")).ravel()
+                return _read_column(path, table, i)
             except Exception as exc:  # noqa: BLE001
                 raise FitsFormatError(f"{where}: cannot read column {names[i]} "
                                       f"({type(exc).__name__}: {exc}); truncated file?") from exc
@@ -238,7 +263,10 @@ def read_healpix(path, wanted, *, hdu: int | None = None, convert_units: bool = 
                                           f"(UNSEEN = {UNSEEN:g}); pass allow_unseen=True to mask them")
                 col[bad] = 0.0
                 bad_any |= bad
-            np.multiply(nest_to_ring(col) if ordering == "NESTED" else col, factors[k], out=maps[k], dtype=np.float64)
+            if ordering == "NESTED":
+                _reorder(col, "NEST", "nest2ring", out=maps[k], scale=factors[k])
+            else:
+                np.multiply(col, factors[k], out=maps[k], dtype=np.float64)
             del col
         first_col = None
     if ordering == "NESTED":

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .kernels import count_invalid
 from .sphere import npix_to_nside
 
 UNSEEN = -1.6375e30
@@ -28,10 +29,11 @@ def check_finite(values: np.ndarray, what: str, labels=None) -> None:
 
     values: ``(..., n)``; ``labels`` (optional) names the leading index, e.g. simulation ids.
     """
-    bad = bad_pixels(values)
-    if not bad.any():
-        return
     values = np.asarray(values)
+    rows = values.reshape(-1, values.shape[-1]) if values.ndim else values.reshape(1, 1)
+    if not any(count_invalid(row) for row in rows):  # no temporaries on the common path
+        return
+    bad = bad_pixels(values)
     first = np.unravel_index(np.argmax(bad), bad.shape)
     value = values[first]
     kind = "NaN" if np.isnan(value) else "UNSEEN" if np.isclose(value, UNSEEN, rtol=1e-4) else "infinite/huge"
