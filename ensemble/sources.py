@@ -92,7 +92,12 @@ class PreparedEnsemble:
         return self.prepare(self.source.simulation(int(sim)))
 
     def draw_batch(self, sims, dtype=np.float64) -> np.ndarray:
-        return np.stack([self.draw(s) for s in sims]).astype(dtype, copy=False)
+        """Prepared maps ``(len(sims), 3, npix_out)`` in ``dtype``, written into one array."""
+        sims = list(sims)
+        out = np.empty((len(sims), 3, 12 * self.nside**2), dtype=dtype)
+        for k, sim in enumerate(sims):
+            out[k] = self.draw(sim)
+        return out
 
     @property
     def sims(self) -> np.ndarray:
