@@ -313,10 +313,10 @@ def _sensitivity(args) -> int:
     store.write_dataset(result, out / "sensitivity.zarr")
     for name, ax in plots.sensitivity_figures(result).items():
         plots.save(ax, out / f"{name}.png")
-    panels = {}
+    panels, noise = {}, study.noise()
     for gamma, cl in zip(result.gamma.values, result.cl.values):
         label = "no noise" if np.isinf(gamma) else f"gamma = {gamma:g}"
-        panels[f"nSI map + noise, {label}"] = study.noisy_map(gamma, study.noise())[0]
+        panels[f"nSI map + noise, {label}"] = study.noisy_map(gamma, noise)[0]
         panels[f"SI simulation, {label}"] = generators.GaussianSI(cl, nside, root_seed=args.seed).draw(0)[0]
     plots.save(plots.sky_figure(panels, footprint.mask), out / "sensitivity_maps.png")
     rows = [{"gamma": float(g), "alpha_fisher_p": float(result.alpha_fisher_p.sel(gamma=g)),

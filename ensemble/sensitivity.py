@@ -25,6 +25,7 @@ from . import beams, generators, inference, powerspec, sphere, statistics
 from .masks import Footprint
 from .noise import WhiteNoise
 from .progress import progress_iter
+from .readers import nest_to_ring, ring_to_nest
 
 
 def bandpass(lmax: int, l_low: int = 35, l_high: int = 40) -> np.ndarray:
@@ -78,16 +79,12 @@ def std_mask(field: np.ndarray, nside_coarse: int = 16, threshold: float | None 
              fsky: float | None = None) -> np.ndarray:
     """Bool mask ``(npix,)`` keeping the Nside-``nside_coarse`` superpixels whose std of
     ``field`` is at most ``threshold`` (map units), or the quietest fraction ``fsky``."""
-    nside = sphere.npix_to_nside(field.size)
-    import healpy as hp
-
-    nested = hp.reorder(field, r2n=True).reshape(12 * nside_coarse**2, -1)
-    std = nested.std(axis=1)
     if (threshold is None) == (fsky is None):
         raise ValueError("std_mask: give exactly one of threshold or fsky")
+    nested = ring_to_nest(np.asarray(field, dtype=np.float64)).reshape(sphere.nside_to_npix(nside_coarse), -1)
+    std = nested.std(axis=1)
     cut = threshold if threshold is not None else np.quantile(std, fsky)
-    keep = np.repeat(std <= cut, nested.shape[1])
-    return hp.reorder(keep.astype(np.float64), n2r=True) > 0.5
+    return nest_to_ring(np.repeat(std <= cut, nested.shape[1]))
 
 
 @dataclass

@@ -68,7 +68,10 @@ def _exponential_weights(q: np.ndarray, tol: float, max_iter: int) -> np.ndarray
         if np.max(np.abs(grad)) < tol:
             return w
         hessian = (q * w[:, None]).T @ q / w.size - np.outer(grad, grad)
-        step = np.linalg.solve(hessian, grad)
+        try:
+            step = np.linalg.solve(hessian, grad)
+        except np.linalg.LinAlgError:
+            break
         t = 1.0
         while t > 1e-8:
             trial = objective(lam - t * step)
