@@ -65,7 +65,7 @@ def naive_args(footprint, thresholds) -> tuple:
 def kernel_args(block, footprint, thresholds) -> tuple:
     """Arguments of ``kernels.fused_batch_tensors`` exactly as ``statistics._block_tensors``
     builds them from a block ``(nsim, 3, npix)``."""
-    return (block[:, 0], block[:, 1], block[:, 2], *kernel_arguments(footprint, thresholds))
+    return (np.ascontiguousarray(block), *kernel_arguments(footprint, thresholds))
 
 
 def timed(fn, repeats: int, per: int = 1) -> tuple[float, float]:

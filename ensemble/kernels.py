@@ -3,8 +3,11 @@
 One fused pass over the unmasked pixels of a map accumulates, for every threshold bin, the
 contour Minkowski tensor W1 (METHOD.md §3) and, in the same pass, the D tensor
 M = Σ_p w_p g_p g_pᵀ (METHOD.md §5). A pixel touches only the threshold bins it falls in.
-The unmasked pixels are visited as runs of consecutive RING pixels: memory is read in order
-and the local frames come from the ring's θ and a rotation recurrence in φ, not from arrays.
+The unmasked pixels are visited as runs of consecutive RING pixels, in blocks of at most
+:data:`BLOCK` pixels: a vectorised loop computes every per-pixel term of a block, then a short
+scalar loop adds the W1 terms to the pixels' bins. Sums over pixels keep one partial sum per
+position in the block, so the order of the additions is fixed by the mask alone (no fast-math
+reassociation; results do not depend on the CPU's vector width).
 
 Tensor components, per threshold: ``[a, b, c] = [Σ W u_;φ², Σ W u_;θ², Σ W u_;θ u_;φ]`` with
 ``W = ΔΩ / (16π Δν |∇u|)``; W1 = [[a, −c], [−c, b]] in the (e_θ, e_φ) basis. D-tensor
@@ -18,18 +21,11 @@ import numpy as np
 
 TENSOR_COMPONENTS = ("a", "b", "c")
 
-
 BAD_LIMIT = 1e30  # |value| at or above this (or NaN) is UNSEEN/invalid
+BLOCK = 256  # pixels per vectorised block
+FAR = 1e300  # bin coordinate given to pixels that enter no bin (zero gradient, invalid value)
 
-# Columns of the per-run geometry: cos θ, sin θ of the ring; cos φ, sin φ of the run's first
-# pixel; cos Δφ, sin Δφ of the ring's pixel spacing.
-RUN_GEOMETRY = ("cos_theta", "sin_theta", "cos_phi0", "sin_phi0", "cos_dphi", "sin_dphi")
-
-
-@numba.njit(nogil=True, cache=True, inline="always")
-def _invalid(a, b, c):
-    """True if any of the three values is NaN, infinite or UNSEEN."""
-    return not (abs(a) < BAD_LIMIT and abs(b) < BAD_LIMIT and abs(c) < BAD_LIMIT)
+_jit = numba.njit(nogil=True, cache=True, error_model="numpy")
 
 
 @numba.njit(nogil=True, cache=True)
@@ -42,28 +38,32 @@ def count_invalid(values):
     return n
 
 
-@numba.njit(nogil=True, cache=True)
+@_jit
 def masked_moments(u, runs):
-    """Mean and std (ddof 0) of ``u`` over the pixel runs, in one float64 pass on values
-    shifted by the first one (no cancellation for fields whose offset exceeds their std)."""
+    """Mean and std (ddof 0) of ``u`` over the pixel runs ``(nrun, 2)``, in one float64 pass
+    on values shifted by the first one (no cancellation for fields whose offset exceeds their
+    std)."""
     shift = np.float64(u[runs[0, 0]])
+    s = np.zeros(BLOCK)
+    s2 = np.zeros(BLOCK)
     n = 0
-    s = 0.0
-    s2 = 0.0
     for r in range(runs.shape[0]):
-        for p in range(runs[r, 0], runs[r, 1]):
-            d = u[p] - shift
-            s += d
-            s2 += d * d
-        n += runs[r, 1] - runs[r, 0]
-    m = s / n
-    return shift + m, np.sqrt(max(s2 / n - m * m, 0.0))
+        stop = runs[r, 1]
+        n += stop - runs[r, 0]
+        for first in range(runs[r, 0], stop, BLOCK):
+            block = u[first:min(first + BLOCK, stop)]
+            for j in range(block.size):
+                d = block[j] - shift
+                s[j] += d
+                s2[j] += d * d
+    m = s.sum() / n
+    return shift + m, np.sqrt(max(s2.sum() / n - m * m, 0.0))
 
 
-@numba.njit(nogil=True, cache=True)
+@_jit
 def _first_bin(x, nu, half, guess):
     """Smallest i with ``x - nu[i] < half`` (nu increasing): the first bin that can hold x.
-    Starts from ``guess`` and walks (one step or none for evenly spaced thresholds)."""
+    Starts from ``guess`` and walks."""
     i = min(max(guess, 0), nu.size)
     while i > 0 and x - nu[i - 1] < half:
         i -= 1
@@ -72,94 +72,121 @@ def _first_bin(x, nu, half, guess):
     return i
 
 
-@numba.njit(nogil=True, cache=True)
-def fused_map_tensors(u, u_theta, u_phi, runs, geometry, weights, nu, dnu, domega, tensor, counts, dtensor):
-    """Accumulate the CMT and D tensors of one map (outputs are zeroed first).
+@numba.njit(nogil=True, cache=True, inline="always")
+def _add_to_bin(sums, i, a, b, c):
+    sums[i, 0] += a
+    sums[i, 1] += b
+    sums[i, 2] += c
+    sums[i, 3] += 1.0
+
+
+@_jit
+def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, domega, tensor, counts, dtensor):
+    """Accumulate the CMT and D tensors of one map (outputs are overwritten).
 
     u, u_theta, u_phi: (npix,) field, ∂u/∂θ, (1/sinθ)∂u/∂φ (RING); runs: (nrun, 2) [first,
-    stop) pixel ranges of the unmasked pixels, each within one ring; geometry: (nrun, 6)
-    :data:`RUN_GEOMETRY`; weights: (n,) D weights of the unmasked pixels in run order;
-    nu: (nnu,) increasing bin centres; dnu: bin width; domega: pixel solid angle (sr).
-    Outputs: tensor (nnu, 3), counts (nnu,) pixels per bin, dtensor (6,).
+    stop) pixel ranges of the unmasked pixels, each within one ring, in increasing order;
+    ring: (nrun, 2) cos θ, sin θ of each run's ring; azimuth: (2, n) cos φ, sin φ of the
+    unmasked pixels; weights: (n,) their D weights; nu: (nnu,) increasing bin centres; dnu:
+    bin width; domega: pixel solid angle (sr). Outputs: tensor (nnu, 3), counts (nnu,) pixels
+    per bin, dtensor (6,).
     Returns the (mean, std) used to rescale the field and the count of NaN, infinite or UNSEEN
     values among the three maps at the unmasked pixels; if that count is not 0 or the std is 0,
     the outputs are meaningless and must be discarded.
+
+    The bin of a pixel is guessed from its rescaled value x, then checked against ν exactly as
+    the bin reads (``-Δν/2 <= x - ν_i < Δν/2``); a pixel whose guess is wrong or that may lie
+    in more than one bin (rounding at an edge, uneven or overlapping bins) walks the thresholds.
     """
     mean, std = masked_moments(u, runs)
     half = 0.5 * dnu
-    norm = domega / (16.0 * np.pi * dnu)
     nnu = nu.size
     inv_step = (nnu - 1) / (nu[-1] - nu[0]) if nnu > 1 else 0.0
     start = nu[0] + half
-    tensor[:] = 0.0
-    counts[:] = 0
-    dtensor[:] = 0.0
-    nbad = 0
-    if not std > 0.0:  # constant, or NaN/inf in u: only count the invalid values
-        for r in range(runs.shape[0]):
-            for p in range(runs[r, 0], runs[r, 1]):
-                nbad += _invalid(u[p], u_theta[p], u_phi[p])
-        return mean, std, nbad
     inv_std = 1.0 / std
-    mxx = myy = mzz = mxy = mxz = myz = 0.0
-    k = 0
+    padded = np.full(nnu + 3, np.inf)  # padded[i + 1] = nu[i], -inf before the first
+    padded[0] = -np.inf
+    padded[1:nnu + 1] = nu
+    xs, ta, tb, tc = np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK)
+    guess = np.empty(BLOCK, np.int64)
+    d = np.zeros((6, BLOCK))
+    dxx, dyy, dzz, dxy, dxz, dyz = d[0], d[1], d[2], d[3], d[4], d[5]
+    sums = np.zeros((nnu + 1, 4))  # per bin: the three W1 sums and the pixel count; the
+    #                                last row takes pixels in no bin
+    cos_phi, sin_phi = azimuth[0], azimuth[1]
+    nbad = 0
+    k = 0  # index of the block's first pixel among the unmasked ones
     for r in range(runs.shape[0]):
-        ct, st = geometry[r, 0], geometry[r, 1]
-        cp, sp = geometry[r, 2], geometry[r, 3]
-        cd, sd = geometry[r, 4], geometry[r, 5]
-        for p in range(runs[r, 0], runs[r, 1]):
-            w = weights[k]
-            k += 1
-            c, s = cp, sp
-            cp, sp = cp * cd - sp * sd, sp * cd + cp * sd
-            if _invalid(u[p], u_theta[p], u_phi[p]):
-                nbad += 1
-                continue
-            x = (u[p] - mean) * inv_std
-            gt = u_theta[p] * inv_std
-            gp = u_phi[p] * inv_std
-            # g = gt e_θ + gp e_φ, e_θ = (cosθ cosφ, cosθ sinφ, −sinθ), e_φ = (−sinφ, cosφ, 0)
-            gx = gt * ct * c - gp * s
-            gy = gt * ct * s + gp * c
-            gz = -gt * st
-            mxx += w * gx * gx
-            myy += w * gy * gy
-            mzz += w * gz * gz
-            mxy += w * gx * gy
-            mxz += w * gx * gz
-            myz += w * gy * gz
-            g2 = gt * gt + gp * gp
-            if g2 == 0.0:
-                continue
-            wc = norm / np.sqrt(g2)
-            guess = min(max((x - start) * inv_step, -1.0), float(nnu))
-            i = _first_bin(x, nu, half, int(np.floor(guess)) + 1)
-            while i < nnu and x - nu[i] >= -half:
-                tensor[i, 0] += wc * gp * gp
-                tensor[i, 1] += wc * gt * gt
-                tensor[i, 2] += wc * gt * gp
-                counts[i] += 1
-                i += 1
-    dtensor[0], dtensor[1], dtensor[2] = mxx, myy, mzz
-    dtensor[3], dtensor[4], dtensor[5] = mxy, mxz, myz
+        ct, st = ring[r, 0], ring[r, 1]
+        stop = runs[r, 1]
+        for first in range(runs[r, 0], stop, BLOCK):
+            m = min(BLOCK, stop - first)
+            ub, thb, phb = u[first:first + m], u_theta[first:first + m], u_phi[first:first + m]
+            cb, sb, wb = cos_phi[k:k + m], sin_phi[k:k + m], weights[k:k + m]
+            k += m
+            for j in range(m):
+                x = np.float64(ub[j])
+                gt = np.float64(thb[j])
+                gp = np.float64(phb[j])
+                nbad += not (abs(x) < BAD_LIMIT and abs(gt) < BAD_LIMIT and abs(gp) < BAD_LIMIT)
+                # D tensor: g = gt e_θ + gp e_φ, e_θ = (cosθ cosφ, cosθ sinφ, −sinθ), e_φ = (−sinφ, cosφ, 0)
+                c, s, w = cb[j], sb[j], wb[j]
+                gx = gt * ct * c - gp * s
+                gy = gt * ct * s + gp * c
+                gz = -gt * st
+                wx, wy = w * gx, w * gy
+                dxx[j] += wx * gx
+                dyy[j] += wy * gy
+                dzz[j] += w * gz * gz
+                dxy[j] += wx * gy
+                dxz[j] += wx * gz
+                dyz[j] += wy * gz
+                # W1 terms, |∇u|^-1 (gp², gt², gt gp), and the bin coordinate
+                g2 = gt * gt + gp * gp
+                inv = 1.0 / np.sqrt(g2)
+                ta[j] = inv * gp * gp
+                tb[j] = inv * gt * gt
+                tc[j] = inv * gt * gp
+                x = (x - mean) * inv_std
+                x = x if (g2 > 0.0 and abs(x) < FAR) else FAR
+                xs[j] = x
+                guess[j] = min(int(np.floor(min(max((x - start) * inv_step, -1.0), float(nnu)))) + 1, nnu)
+            for j in range(m):
+                x, i = xs[j], guess[j]
+                if x - padded[i] >= half and x - padded[i + 1] < half and x - padded[i + 2] < -half:
+                    # the guess is right and x lies in bin i or in none (the spare last row)
+                    _add_to_bin(sums, i if x - padded[i + 1] >= -half else nnu, ta[j], tb[j], tc[j])
+                    continue
+                i = _first_bin(x, nu, half, i)
+                while i < nnu and x - nu[i] >= -half:
+                    _add_to_bin(sums, i, ta[j], tb[j], tc[j])
+                    i += 1
+    norm = domega / (16.0 * np.pi * dnu) * inv_std
+    for i in range(nnu):
+        for c in range(3):
+            tensor[i, c] = norm * sums[i, c]
+        counts[i] = int(sums[i, 3])
+    for c in range(6):
+        dtensor[c] = d[c].sum() * inv_std * inv_std
     return mean, std, nbad
 
 
-@numba.njit(nogil=True, cache=True)
-def fused_batch_tensors(u, u_theta, u_phi, runs, geometry, weights, nu, dnu, domega):
-    """:func:`fused_map_tensors` over a batch of maps, each input ``(nsim, npix)``.
+@_jit
+def fused_batch_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega):
+    """:func:`fused_map_tensors` over a batch ``maps (nsim, 3, npix)`` = [u, u_;θ, u_;φ] per
+    map (C-contiguous, so that every map is read as contiguous rows).
 
     Returns tensor (nsim, nnu, 3), counts (nsim, nnu), dtensor (nsim, 6) and moments
     (nsim, 3) = [mean, std, number of invalid pixels].
     """
-    nsim = u.shape[0]
+    nsim = maps.shape[0]
     tensor = np.empty((nsim, nu.size, 3))
     counts = np.empty((nsim, nu.size), dtype=np.int64)
     dtensor = np.empty((nsim, 6))
     moments = np.empty((nsim, 3))
     for s in range(nsim):
         mean, std, nbad = fused_map_tensors(
-            u[s], u_theta[s], u_phi[s], runs, geometry, weights, nu, dnu, domega,
+            maps[s, 0], maps[s, 1], maps[s, 2], runs, ring, azimuth, weights, nu, dnu, domega,
             tensor[s], counts[s], dtensor[s],
         )
         moments[s, 0] = mean

@@ -68,26 +68,22 @@ class Footprint:
         return 4 * np.pi / self.mask.size
 
     @cached_property
-    def runs(self) -> tuple[np.ndarray, np.ndarray]:
-        """The unmasked pixels as runs of consecutive pixels within one ring: ``[first, stop)``
-        int64 ``(nrun, 2)`` and their geometry float64 ``(nrun, 6)``
-        (:data:`ensemble.kernels.RUN_GEOMETRY`)."""
+    def runs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The unmasked pixels as the kernels visit them: runs of consecutive pixels within one
+        ring, ``[first, stop)`` int64 ``(nrun, 2)``; cos θ and sin θ of each run's ring, float64
+        ``(nrun, 2)``; cos φ and sin φ of each unmasked pixel, float64 ``(2, n)``."""
         info = sphere.ring_info(self.nside)
-        nphi = info["nphi"].astype(np.int64)
         ringstart = info["ringstart"].astype(np.int64)
-        ring = np.repeat(np.arange(nphi.size), nphi)
         mask = self.mask
         first_of_ring = np.zeros(mask.size, bool)
         first_of_ring[ringstart] = True
         last_of_ring = np.roll(first_of_ring, -1)
         starts = np.flatnonzero(mask & (first_of_ring | ~np.roll(mask, 1)))
         stops = np.flatnonzero(mask & (last_of_ring | ~np.roll(mask, -1))) + 1
-        r = ring[starts]
-        dphi = 2 * np.pi / nphi[r]
-        phi = info["phi0"][r] + (starts - ringstart[r]) * dphi
-        theta = info["theta"][r]
-        geometry = np.stack([np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi), np.cos(dphi), np.sin(dphi)], -1)
-        return np.stack([starts, stops], -1), geometry
+        theta = info["theta"][np.searchsorted(ringstart, starts, side="right") - 1]
+        phi = sphere.pixel_angles(self.nside)[1][self.pixels]
+        ring = np.stack([np.cos(theta), np.sin(theta)], -1)
+        return np.stack([starts, stops], -1), ring, np.stack([np.cos(phi), np.sin(phi)])
 
     @cached_property
     def weights(self) -> np.ndarray:

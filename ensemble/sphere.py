@@ -181,7 +181,8 @@ def rotate_alm(alm: np.ndarray, psi: float, theta: float, phi: float, nthreads: 
 
 
 @lru_cache(maxsize=16)
-def _angles(nside: int) -> tuple[np.ndarray, np.ndarray]:
+def pixel_angles(nside: int) -> tuple[np.ndarray, np.ndarray]:
+    """Colatitude θ and longitude φ (rad) of the RING pixel centres, each float64 ``(npix,)``."""
     base = ducc0.healpix.Healpix_Base(int(nside), "RING")
     ang = base.pix2ang(np.arange(nside_to_npix(nside)))
     return ang[:, 0], ang[:, 1]
@@ -189,14 +190,14 @@ def _angles(nside: int) -> tuple[np.ndarray, np.ndarray]:
 
 def pixel_vectors(nside: int) -> np.ndarray:
     """Unit vectors of the pixel centres, float64 ``(npix, 3)``."""
-    theta, phi = _angles(nside)
+    theta, phi = pixel_angles(nside)
     st = np.sin(theta)
     return np.stack([st * np.cos(phi), st * np.sin(phi), np.cos(theta)], axis=-1)
 
 
 def local_frames(nside: int) -> tuple[np.ndarray, np.ndarray]:
     """Local unit vectors ``e_θ, e_φ`` at the pixel centres, each float64 ``(npix, 3)``."""
-    theta, phi = _angles(nside)
+    theta, phi = pixel_angles(nside)
     ct, st, cp, sp = np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi)
     e_theta = np.stack([ct * cp, ct * sp, -st], axis=-1)
     e_phi = np.stack([-sp, cp, np.zeros_like(phi)], axis=-1)

@@ -84,16 +84,15 @@ def as_maps(maps) -> xr.DataArray:
 
 
 def kernel_arguments(footprint: Footprint, thresholds: Thresholds) -> tuple:
-    """The arguments of :func:`ensemble.kernels.fused_batch_tensors` after the three maps."""
-    runs, geometry = footprint.runs
-    return runs, geometry, footprint.weights, thresholds.values, thresholds.dnu, footprint.pixel_area
+    """The arguments of :func:`ensemble.kernels.fused_batch_tensors` after the maps."""
+    return *footprint.runs, footprint.weights, thresholds.values, thresholds.dnu, footprint.pixel_area
 
 
 def _block_tensors(block, sims, *, footprint: Footprint, thresholds: Thresholds):
     """Kernel over a block ``(nsim, 3, npix)``; raises on invalid pixels or empty bins."""
     nu = thresholds.values
     tensor, counts, dtensor, moments = kernels.fused_batch_tensors(
-        block[:, 0], block[:, 1], block[:, 2], *kernel_arguments(footprint, thresholds)
+        np.ascontiguousarray(block), *kernel_arguments(footprint, thresholds)
     )
     bad = moments[:, 2] > 0
     if bad.any():

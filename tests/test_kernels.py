@@ -5,18 +5,21 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ensemble import masks, sphere, statistics
+from ensemble import kernels, masks, sphere, statistics
 
 from .reference import reference_statistics
 
 
-def random_case(seed, nside, keep, n_nu, dnu, lo, step):
+def random_case(seed, nside, keep, n_nu, dnu, lo, step, uneven=False):
+    """Maps (3, npix), a random mask, thresholds from lo by step (each step scaled by a random
+    factor in [0.2, 1.8] if uneven) and the bin width."""
     rng = np.random.default_rng(seed)
     npix = sphere.nside_to_npix(nside)
     maps = rng.standard_normal((3, npix)) * np.array([1.0, 3.0, 2.0])[:, None]
     mask = rng.random(npix) < keep
     mask[rng.integers(npix)] = True
-    return maps, mask, lo + step * np.arange(n_nu), dnu
+    steps = step * (rng.uniform(0.2, 1.8, n_nu) if uneven else np.ones(n_nu))
+    return maps, mask, lo + np.concatenate([[0.0], np.cumsum(steps[1:])]), dnu
 
 
 @settings(max_examples=40, deadline=None)
@@ -29,10 +32,22 @@ def random_case(seed, nside, keep, n_nu, dnu, lo, step):
     lo=st.floats(-2.5, 0.5),
     step=st.floats(0.01, 0.5),
     dtype=st.sampled_from([np.float32, np.float64]),
+    uneven=st.booleans(),
 )
-def test_fused_kernel_equals_per_threshold_reference(seed, nside, keep, n_nu, dnu, lo, step, dtype):
-    maps, mask, nu, dnu = random_case(seed, nside, keep, n_nu, dnu, lo, step)
-    maps = maps.astype(dtype)
+def test_fused_kernel_equals_per_threshold_reference(seed, nside, keep, n_nu, dnu, lo, step, dtype, uneven):
+    maps, mask, nu, dnu = random_case(seed, nside, keep, n_nu, dnu, lo, step, uneven)
+    assert_equals_reference(maps.astype(dtype), mask, nu, dnu)
+
+
+@pytest.mark.parametrize("nside, keep", [(128, 1.0), (128, 0.995), (256, 1.0)])
+def test_long_rings_split_into_blocks_equal_reference(nside, keep):
+    """Rings of 512 and 1024 pixels span several of the kernel's blocks."""
+    assert 4 * nside > kernels.BLOCK
+    maps, mask, nu, dnu = random_case(nside, nside, keep, 33, 0.125, -2.0, 0.125)
+    assert_equals_reference(maps, mask, nu, dnu)
+
+
+def assert_equals_reference(maps, mask, nu, dnu):
     footprint = masks.Footprint(mask, weights_method="uniform")
     ref = reference_statistics(maps, mask, nu, dnu, np.ones(mask.sum()))
     thresholds = statistics.Thresholds(tuple(nu), dnu)
