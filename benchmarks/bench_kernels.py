@@ -4,7 +4,8 @@ call and the transform, per Nside-128 map (lmax 383, 1° FWHM SI Gaussian maps, 
 
 Run: ``python benchmarks/bench_kernels.py [--repeats 7]`` (about 30 s on 2 cores). Prints the
 machine, the agreement of the naive implementation with the kernel, and a table of ms per map
-(median and min over the repeats) with the ratio naive/fused.
+(median and min over the repeats; three times as many for the kernel alone) with the ratio
+naive/fused.
 """
 
 from __future__ import annotations
@@ -125,7 +126,7 @@ def main(repeats: int) -> None:
             fused = {}
             for n in (1, BATCH):
                 args = kernel_args(block[:n], footprint, thresholds)
-                fused[n] = timed(lambda: kernels.fused_batch_tensors(*args), repeats, n)
+                fused[n] = timed(lambda: kernels.fused_batch_tensors(*args), 3 * repeats, n)  # ~1 ms calls
             single_args = (*block[0], *naive_args(footprint, thresholds))
             naive = timed(lambda: naive_tensors(*single_args), repeats)
             measure(block[:1], footprint, thresholds)
