@@ -74,6 +74,7 @@ def _first_bin(x, nu, half, guess):
 
 @numba.njit(nogil=True, cache=True, inline="always")
 def _add_to_bin(sums, i, a, b, c):
+    """Add one pixel's W1 terms (a, b, c) and a count of 1 to row i of ``sums (nbin, 4)``."""
     sums[i, 0] += a
     sums[i, 1] += b
     sums[i, 2] += c
