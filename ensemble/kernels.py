@@ -151,7 +151,7 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
                 x = (x - mean) * inv_std
                 x = x if (g2 > 0.0 and abs(x) < FAR) else FAR
                 xs[j] = x
-                guess[j] = min(int(np.floor(min(max((x - start) * inv_step, -1.0), float(nnu)))) + 1, nnu)
+                guess[j] = min(max(int(np.floor(min(max((x - start) * inv_step, -1.0), float(nnu)))) + 1, 0), nnu)
             for j in range(m):
                 x, i = xs[j], guess[j]
                 if x - padded[i] >= half and x - padded[i + 1] < half and x - padded[i + 2] < -half:
