@@ -93,7 +93,7 @@ def analyse_e(q: np.ndarray, u: np.ndarray, lmax: int, niter: int = 3, nthreads:
         raise ValueError(f"Q and U must be 1-D maps of one size, got shapes {q.shape} and {u.shape}")
     check_nside(q.size, "Q/U maps")
     qu = _stacked(q, u)
-    check_finite(qu, "Q/U maps")
+    check_finite(qu, "Q/U maps", axes={"map": ["Q", "U"], "pixel": np.arange(q.size)})
     return sphere.map2alm(qu, lmax, spin=2, niter=niter, nthreads=nthreads)[0]
 
 

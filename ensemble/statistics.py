@@ -96,7 +96,8 @@ def _block_tensors(block, sims, *, footprint: Footprint, thresholds: Thresholds)
     )
     bad = moments[:, 2] > 0
     if bad.any():
-        check_finite(block[bad][:, :, footprint.pixels], "maps", labels=np.asarray(sims)[bad])
+        check_finite(block[bad][:, :, footprint.pixels], "maps (unmasked pixels)",
+                     axes={"sim": np.asarray(sims)[bad], "field": FIELDS, "pixel": footprint.pixels})
     flat = moments[:, 1] == 0
     if flat.any():
         raise ValueError(f"maps: sim {np.asarray(sims)[flat][:10].tolist()} is constant over the mask")

@@ -24,10 +24,11 @@ def bad_pixels(values: np.ndarray) -> np.ndarray:
     return ~np.isfinite(values) | (np.abs(values) >= 1e30)
 
 
-def check_finite(values: np.ndarray, what: str, labels=None) -> None:
+def check_finite(values: np.ndarray, what: str, axes: dict[str, np.ndarray] | None = None) -> None:
     """Raise if any value is NaN, infinite or UNSEEN.
 
-    values: ``(..., n)``; ``labels`` (optional) names the leading index, e.g. simulation ids.
+    values: ``(..., n)``; ``axes`` (optional) names every axis with its labels, in order (e.g.
+    ``{"sim": ids, "field": names, "pixel": indices}``), so that the message can say where.
     """
     values = np.asarray(values)
     rows = values.reshape(-1, values.shape[-1]) if values.ndim else values.reshape(1, 1)
@@ -35,13 +36,17 @@ def check_finite(values: np.ndarray, what: str, labels=None) -> None:
         return
     bad = bad_pixels(values)
     first = np.unravel_index(np.argmax(bad), bad.shape)
-    value = values[first]
-    kind = "NaN" if np.isnan(value) else "UNSEEN" if np.isclose(value, UNSEEN, rtol=1e-4) else "infinite/huge"
-    where = ""
-    if labels is not None and bad.ndim > 1:
-        rows = np.unique(np.nonzero(bad.reshape(bad.shape[0], -1).any(axis=1))[0])
-        where = f" in sim {[int(np.asarray(labels)[r]) for r in rows[:10]]}"
-    raise ValueError(
-        f"{what}: {int(bad.sum())} {kind} value(s) among the unmasked pixels{where} "
-        f"(first: {value!r} at index {tuple(int(i) for i in first)}); mask them or fix the map"
-    )
+    value = float(values[first])
+    nan = int(np.isnan(values).sum())
+    unseen = int(np.isclose(values, UNSEEN, rtol=1e-4).sum())
+    kinds = ", ".join(f"{n} {name}" for n, name in
+                      ((nan, "NaN"), (unseen, "UNSEEN"), (int(bad.sum()) - nan - unseen, "infinite/huge")) if n)
+    if axes is None:
+        where, at = "", f"index {tuple(int(i) for i in first)}"
+    else:
+        labels = [np.asarray(v) for v in axes.values()]
+        at = ", ".join(f"{name} {label[i].item()}" for name, label, i in zip(axes, labels, first))
+        bad_rows = np.flatnonzero(bad.reshape(bad.shape[0], -1).any(axis=1))
+        where = f" in {next(iter(axes))} {[labels[0][r].item() for r in bad_rows[:10]]}"
+    raise ValueError(f"{what}: {int(bad.sum())} invalid value(s) ({kinds}){where} (first: {value} at {at}); "
+                     "mask them or fix the map")

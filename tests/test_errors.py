@@ -24,7 +24,8 @@ def thresholds():
 @pytest.mark.parametrize("field", [0, 1, 2])
 def test_invalid_pixel_inside_mask(maps, thresholds, value, kind, field):
     maps[field, 100] = value
-    with pytest.raises(ValueError, match=kind):
+    name = statistics.FIELDS[field]
+    with pytest.raises(ValueError, match=rf"1 {kind}.* at sim 0, field {name}, pixel 100\)"):
         statistics.measure(maps, masks.Footprint.full_sky(NSIDE), thresholds)
 
 
