@@ -45,7 +45,8 @@ from .validation import UNSEEN, bad_pixels
 __all__ = [
     "FitsFormatError", "PlanckFormatWarning", "HealpixMaps", "StokesMaps", "BeamTransfer",
     "BinaryMask", "read_healpix", "healpix_nside", "read_qu", "read_component_map", "read_dust", "read_beam",
-    "nest_to_ring", "ring_to_nest", "downgrade_mask", "read_mask", "FFP10Simulations", "unit_factor",
+    "nest_to_ring", "ring_to_nest", "downgrade_mask", "read_mask", "FFP10Simulations", "sum_simulation",
+    "unit_factor",
 ]
 
 Q_NAMES = ("Q_STOKES", "Q_POLARISATION", "Q_POLARIZATION", "Q")
@@ -331,6 +332,18 @@ class StokesMaps:
     attrs: dict = field(default_factory=dict)
 
 
+def sum_simulation(parts: list[StokesMaps]) -> StokesMaps:
+    """The sum of the Q, U of one simulation's parts (e.g. CMB k and noise k), each with attrs
+    ``files`` and ``sim``; UNSEEN pixels of any part are UNSEEN in the sum."""
+    sim = parts[0].attrs["sim"]
+    files = [f for m in parts for f in m.attrs["files"]]
+    if len({m.nside for m in parts}) > 1:
+        raise FitsFormatError(f"simulation {sim}: Nside differs between {files} ({[m.nside for m in parts]})")
+    bad = [m.bad for m in parts if m.bad is not None]
+    return StokesMaps(sum(m.q for m in parts), sum(m.u for m in parts), parts[0].nside,
+                      bad=np.logical_or.reduce(bad) if bad else None, attrs={"files": files, "sim": sim})
+
+
 def _polcconv(value, where: str) -> tuple[float, str]:
     if value is None:
         warnings.warn(f"{where}: no POLCCONV keyword; assuming COSMO", PlanckFormatWarning, stacklevel=3)
@@ -493,13 +506,9 @@ class FFP10Simulations:
     def read(self, k: int, allow_unseen: bool = False) -> StokesMaps:
         """Q, U of simulation ``k`` (CMB + noise summed for kind 'cmb+noise')."""
         parts = [read_qu(p, allow_unseen=allow_unseen) for p in self.paths(k)]
-        if len({m.nside for m in parts}) > 1:
-            raise FitsFormatError(f"simulation {k}: Nside differs between {[m.attrs['file'] for m in parts]} "
-                                  f"({[m.nside for m in parts]})")
-        bad = [m.bad for m in parts if m.bad is not None]
-        return StokesMaps(sum(m.q for m in parts), sum(m.u for m in parts), parts[0].nside,
-                          bad=np.logical_or.reduce(bad) if bad else None,
-                          attrs={"files": [m.attrs["file"] for m in parts], "sim": int(k)})
+        for m in parts:
+            m.attrs = {"files": [m.attrs["file"]], "sim": int(k)}
+        return sum_simulation(parts)
 
     def attrs(self) -> dict:
         return {"ffp10_directory": str(self.directory), "ffp10_method": self.method, "ffp10_kind": self.kind,

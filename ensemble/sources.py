@@ -40,6 +40,10 @@ class Source:
 
     name: ClassVar[str] = ""
     description: ClassVar[str] = ""
+    parts: ClassVar[dict[str, tuple[str, ...]]] = {}
+    """Kinds of simulation that are the sum of other kinds, e.g. ``{"cmb+noise": ("cmb",
+    "noise")}``, the source being built with ``kind=...``: when those kinds are ingested too,
+    each part is read once for all of them (:func:`ensemble.readers.sum_simulation`)."""
 
     def observed(self) -> StokesMaps:
         """The observed Q, U with their polarization beam ``beam``."""
@@ -122,6 +126,7 @@ class PlanckSource(Source):
     """
 
     pipeline: ClassVar[str] = ""
+    parts: ClassVar[dict[str, tuple[str, ...]]] = {"cmb+noise": ("cmb", "noise")}
     observed_glob: ClassVar[str] = "COM_CMB_IQU-{pipeline}_*_R3.0*_{split}.fits"
 
     def __init__(self, data_dir=".", *, sims_dir=None, observed_file=None, split: str = "full",

@@ -1,6 +1,7 @@
 """Ingestion of look-alike FFP10 files into map stores: equality with one-by-one preparation on a
 2-process cluster, resume after SIGKILL, unreadable files, missing ids, config and CLI."""
 
+import collections
 import os
 import shutil
 import signal
@@ -86,6 +87,28 @@ def test_cluster_ingestion_equals_preparing_one_by_one(datadir, built):
     ds = store.open_map_store(stores["cmb+noise"])
     np.testing.assert_array_equal(ds.observed.values, expect)
     assert ds.attrs["ffp10_skipped"] == {"cmb": [MISSING], "noise": []} and ds.attrs["prep_niter"] == 3
+
+
+def test_each_simulation_file_is_read_once_for_all_stores(tmp_path, datadir, built, monkeypatch):
+    reads = collections.Counter()
+    read_qu = readers.read_qu
+
+    def counted(path, **kwargs):
+        reads[path.name] += 1
+        return read_qu(path, **kwargs)
+
+    monkeypatch.setattr(readers, "read_qu", counted)
+    stores = {kind: tmp_path / path.name for kind, path in built[0].items()}
+    cfg = config.RunConfig.model_validate(run_config(datadir, stores, sims=[0, 1, MISSING]))
+    reports = ingest.ingest(cfg, num_threads=2, progress=False)
+    assert [r.prepared for r in reports] == [[0, 1], [0, 1], [0, 1, MISSING]]
+    sim_files = {name: n for name, n in reads.items() if "_mc_" in name}
+    assert sorted(sim_files) == sorted(readers.CMB_PATTERN.format(method="smica", k=k) for k in (0, 1)) + sorted(
+        readers.NOISE_PATTERN.format(method="smica", k=k) for k in (0, 1, MISSING))
+    assert set(sim_files.values()) == {1}
+    for kind, path in stores.items():
+        mine, theirs = store.open_map_store(path), store.open_map_store(built[0][kind])
+        np.testing.assert_array_equal(mine.maps.values, theirs.maps.sel(sim=mine.sim).values)
 
 
 SLOW_INGEST = """
