@@ -227,8 +227,7 @@ def open_sim_writer(path, nside: int, attrs: dict, *, expect: dict, config: dict
     done = complete.size if complete.all() else int(np.argmin(complete))
     if complete[done:].any():
         raise StoreMismatch(f"{label}: unfinished sims before finished ones; not written by one writer")
-    if done < complete.size:
-        _resize_sims(group, done)
+    _resize_sims(group, done)  # also the arrays a kill left longer than ``complete``
     return group
 
 

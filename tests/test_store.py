@@ -95,6 +95,10 @@ def test_single_writer_store_drops_an_unfinished_last_sim(tmp_path):
     store._resize_sims(group, 3)  # a writer killed after growing the store, before the maps
     group = store.open_sim_writer(path, NSIDE, {"generator": "test"}, expect=EXPECT)
     assert group["sim"].shape == (2,)
+    group["sim"].resize((3,))  # killed while growing: `sim` grown, `complete` and `maps` not
+    group = store.open_sim_writer(path, NSIDE, {"generator": "test"}, expect=EXPECT)
+    assert {name: arr.shape[0] for name, arr in group.arrays() if name not in ("cells", "field")} == {
+        "sim": 2, "maps": 2, "complete": 2}
     store.append_sim(group, 2, maps[2])
     ds = store.open_map_store(path, EXPECT)
     assert ds.sim.values.tolist() == [5, 9, 2] and ds.maps.data.chunksize[0] == 1
