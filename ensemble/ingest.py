@@ -91,10 +91,16 @@ def _prepare_sim(ensembles: dict, sim: int, kinds: list[str]) -> dict[str, tuple
     return out
 
 
-def _prepare_observed(ensemble) -> tuple[np.ndarray, dict]:
-    maps = ensemble.source.observed()
-    attrs = {k: v for k, v in maps.attrs.items() if isinstance(v, (str, int, float, bool))}
-    return ensemble.prepare(maps).astype(np.float32), {**attrs, "observed": ensemble.source.name}
+def _prepare_observed(ensembles: list) -> list[tuple[np.ndarray, dict]]:
+    """The prepared observed map (float32) and its attrs of each ensemble, one after the other
+    (one observed map in memory at a time)."""
+    out = []
+    for ensemble in ensembles:
+        maps = ensemble.source.observed()
+        attrs = {k: v for k, v in maps.attrs.items() if isinstance(v, (str, int, float, bool))}
+        out.append((ensemble.prepare(maps).astype(np.float32), {**attrs, "observed": ensemble.source.name}))
+        del maps
+    return out
 
 
 def _in_order(submit, ids, window: int):
@@ -135,10 +141,9 @@ class _Store:
     todo: np.ndarray
     listing: dict
     report: StoreReport
-    observed: object = None
 
     @classmethod
-    def open(cls, cfg: RunConfig, kind: str, path, pool: _Pool) -> "_Store":
+    def open(cls, cfg: RunConfig, kind: str, path) -> "_Store":
         """Open (or create) the map store at ``path`` for the simulations of ``kind``."""
         ing = cfg.ingest
         path = Path(path)
@@ -149,9 +154,8 @@ class _Store:
         listing = {k: v for k, v in ensemble.attrs().items() if k not in checked}
         group = store.open_sim_writer(path, ensemble.nside, {**checked, "sim_kind": kind}, expect=ing.expect(),
                                       config=cfg.model_dump(mode="json", include={"source", "ingest"}))
-        observed = None if "observed" in group else pool.submit(_prepare_observed, ensemble)
         return cls(kind, ensemble, group, ids[~np.isin(ids, group["sim"][:])], listing,
-                   StoreReport(kind, path, unavailable=unavailable.tolist()), observed)
+                   StoreReport(kind, path, unavailable=unavailable.tolist()))
 
     def add(self, sim: int, ok: bool, result) -> None:
         if ok:
@@ -160,12 +164,12 @@ class _Store:
         else:
             self.report.bad[int(sim)] = result
 
-    def close(self) -> StoreReport:
-        """Write the observed map and the listing attributes; the report of this run."""
+    def close(self, observed: tuple[np.ndarray, dict] | None) -> StoreReport:
+        """Write the observed map ``(maps, attrs)`` if given and the listing attributes; the
+        report of this run."""
         report, group = self.report, self.group
-        if self.observed is not None:
-            maps, attrs = self.observed.result()
-            store.write_observed_map(group, maps, attrs, f"map store {report.path}")
+        if observed is not None:
+            store.write_observed_map(group, *observed, f"map store {report.path}")
         skipped = {k: v for k, v in group.attrs.get("skipped_sims", {}).items() if int(k) not in report.prepared}
         group.attrs.update(store._json({**self.listing, "unavailable_sims": report.unavailable,
                                         "skipped_sims": {**skipped, **{str(k): v for k, v in report.bad.items()}}}))
@@ -175,7 +179,9 @@ class _Store:
 
 def _ingest_stores(cfg: RunConfig, pool: _Pool, progress: bool) -> list[StoreReport]:
     """Prepare into every store of ``cfg.ingest`` the simulations it lacks, one task per id."""
-    stores = [_Store.open(cfg, kind, path, pool) for kind, path in cfg.ingest.stores.items()]
+    stores = [_Store.open(cfg, kind, path) for kind, path in cfg.ingest.stores.items()]
+    unobserved = [s for s in stores if "observed" not in s.group]
+    observed = pool.submit(_prepare_observed, [s.ensemble for s in unobserved]) if unobserved else None
     ensembles = {s.kind: s.ensemble for s in stores}
     if pool.client is not None:
         ensembles = pool.client.scatter(ensembles, broadcast=True, hash=False)
@@ -190,7 +196,8 @@ def _ingest_stores(cfg: RunConfig, pool: _Pool, progress: bool) -> list[StoreRep
         for s in stores:
             if s.kind in results:
                 s.add(sim, *results[s.kind])
-    return [s.close() for s in stores]
+    maps = dict(zip((s.kind for s in unobserved), observed.result())) if observed is not None else {}
+    return [s.close(maps.get(s.kind)) for s in stores]
 
 
 def ingest(cfg: RunConfig, client=None, *, num_threads: int | None = None, progress: bool = True) -> list[StoreReport]:
