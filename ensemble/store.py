@@ -101,6 +101,15 @@ def _resize_sims(group: zarr.Group, n: int) -> None:
             arr.resize((n, *arr.shape[1:]))
 
 
+def _drop_unfinished_tail(group: zarr.Group) -> None:
+    """Trim every ``sim`` array of a reopened store after its last complete sim. A writer grows
+    the store, then writes the new ids, then the data; a kill in between leaves arrays of other
+    lengths or ids never written, and only ever after the last complete sim."""
+    complete = group["complete"][:]
+    done = np.flatnonzero(complete[: min(complete.size, group["sim"].shape[0])])
+    _resize_sims(group, int(done[-1]) + 1 if done.size else 0)
+
+
 # --- map stores -------------------------------------------------------------------------------
 
 def _cells(npix: int) -> np.ndarray:
@@ -192,6 +201,7 @@ def build_map_store(path, generator, sims, *, expect: dict, chunk_size: int = 16
                           {**gen_attrs, **expect, "chunk_size": chunk_size, **provenance_attrs(config)})
     group = zarr.open_group(path, mode="r+")
     check_attrs(label, dict(group.attrs), {**gen_attrs, **expect})
+    _drop_unfinished_tail(group)
     held = group["sim"][:]
     new = _new_ids(label, held, sims)
     if new.size:
@@ -224,10 +234,9 @@ def open_sim_writer(path, nside: int, attrs: dict, *, expect: dict, config: dict
     group = zarr.open_group(path, mode="r+")
     check_attrs(label, dict(group.attrs), {**attrs, **expect})
     complete = group["complete"][:]
-    done = complete.size if complete.all() else int(np.argmin(complete))
-    if complete[done:].any():
+    if not complete[: np.flatnonzero(complete)[-1] + 1 if complete.any() else 0].all():
         raise StoreMismatch(f"{label}: unfinished sims before finished ones; not written by one writer")
-    _resize_sims(group, done)  # also the arrays a kill left longer than ``complete``
+    _drop_unfinished_tail(group)
     return group
 
 
@@ -296,6 +305,7 @@ def prepare_results(path, group: str, template: xr.Dataset, sims: np.ndarray, *,
         _create_results(sub, template.transpose("sim", ...), chunk_size)
     sub = root[f"{group}/sims"]
     check_attrs(label, dict(sub.attrs), {k: v for k, v in _json(attrs).items() if k not in PROVENANCE_KEYS})
+    _drop_unfinished_tail(sub)
     held = sub["sim"][:]
     if held.size > sims.size or not np.array_equal(held, sims[: held.size]):
         raise StoreMismatch(f"{label}: holds sims {held[:3].tolist()}…{held[-3:].tolist()} ({held.size}), "

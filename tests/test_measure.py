@@ -78,6 +78,8 @@ def test_append_resume_and_observed(tmp_path, footprint):
     import zarr
 
     zarr.open_array(path / "default" / "sims" / "complete", mode="r+")[32:40] = False
+    # and a later run was killed after growing `sim`, before writing the new ids
+    zarr.open_array(path / "default" / "sims" / "sim", mode="r+").resize((50,))
     again = stream(path, footprint, range(NSIM), chunk_size=16)
     assert again == [32, 48]  # only the unfinished and the new chunks
     stream(tmp_path / "once.zarr", footprint, chunk_size=16)

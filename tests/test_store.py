@@ -70,6 +70,15 @@ def test_append_equals_building_at_once(tmp_path):
         build(tmp_path / "grown.zarr", range(130, 140))
 
 
+def test_kill_while_growing_the_store_is_resumed(tmp_path):
+    build(tmp_path / "once.zarr", range(24))
+    path = tmp_path / "grown.zarr"
+    build(path, range(16))
+    store._resize_sims(zarr.open_group(path, mode="r+"), 24)  # grown, the new ids never written
+    assert build(path, range(24)) == [16]
+    assert_same_store(tmp_path / "once.zarr", path)
+
+
 def test_arbitrary_ids_with_gaps_append_and_resume(tmp_path):
     ids = [0, 1, 2, 4, 7, 8, 9, 12, 13, 20]  # gaps, as FFP10's missing CMB 00970
     path = tmp_path / "gaps.zarr"
