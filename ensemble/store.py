@@ -234,7 +234,7 @@ def open_sim_writer(path, nside: int, attrs: dict, *, expect: dict, config: dict
     group = zarr.open_group(path, mode="r+")
     check_attrs(label, dict(group.attrs), {**attrs, **expect})
     complete = group["complete"][:]
-    if not complete[: np.flatnonzero(complete)[-1] + 1 if complete.any() else 0].all():
+    if (~complete[:-1] & complete[1:]).any():  # an unfinished sim followed by a finished one
         raise StoreMismatch(f"{label}: unfinished sims before finished ones; not written by one writer")
     _drop_unfinished_tail(group)
     return group

@@ -114,6 +114,9 @@ def test_single_writer_store_drops_an_unfinished_last_sim(tmp_path):
     np.testing.assert_array_equal(ds.maps.values, maps)
     with pytest.raises(store.StoreMismatch, match="generator is 'test' in the store"):
         store.open_sim_writer(path, NSIDE, {"generator": "other"}, expect=EXPECT)
+    zarr.open_array(path / "complete", mode="r+")[1] = False
+    with pytest.raises(store.StoreMismatch, match="unfinished sims before finished ones"):
+        store.open_sim_writer(path, NSIDE, {"generator": "test"}, expect=EXPECT)
 
 
 @pytest.mark.parametrize("key, value", [("nside", 32), ("lmax", 40), ("fwhm_arcmin", 60.0), ("units", "uK")])
