@@ -19,6 +19,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from ensemble import generators, masks, measure, sphere, statistics
+from machine import describe
 
 NSIDE, LMAX, CHUNK = 128, 383, 16
 
@@ -97,6 +98,7 @@ def main() -> None:
         ms = pipeline(gen, footprint, thresholds, args.child)
         print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, tracemalloc.get_traced_memory()[1] / 2**20, ms)
         return
+    print(describe())
     pipeline(gen, footprint, thresholds, 2 * CHUNK)  # compile and warm caches
     rows = {
         "naive healpy + numpy loop (1 thread)": naive(gen, footprint, thresholds, args.naive_nsim),

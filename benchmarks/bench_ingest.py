@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 import yaml
+from machine import describe
 
 CHILD = """
 import resource, sys, time
@@ -40,8 +41,9 @@ print(time.perf_counter() - start, resource.getrusage(resource.RUSAGE_SELF).ru_m
 def ingest(*configs: Path) -> tuple[float, float]:
     """Wall time (s, interpreter start excluded) and peak RSS (GB) of ``ensemble ingest`` on
     each config in turn, in one fresh process."""
-    run = subprocess.run([sys.executable, "-c", CHILD, *map(str, configs)], capture_output=True, text=True,
-                         check=True)
+    run = subprocess.run([sys.executable, "-c", CHILD, *map(str, configs)], capture_output=True, text=True)
+    if run.returncode:
+        raise SystemExit(f"ensemble ingest failed:\n{run.stderr}")
     seconds, peak = run.stderr.split()[-2:]
     return float(seconds), float(peak)
 
@@ -60,6 +62,7 @@ def main() -> None:
     parser.add_argument("--nside", type=int, default=2048, help="Nside of the files")
     parser.add_argument("--nsims", type=int, default=2, help="CMB and noise simulations")
     args = parser.parse_args()
+    print(describe())
     with tempfile.TemporaryDirectory() as tmp:
         tmp, data = Path(tmp), Path(tmp) / "data"
         start = time.perf_counter()

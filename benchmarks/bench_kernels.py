@@ -11,11 +11,8 @@ naive/fused.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import time
 
-import numba
 import numpy as np
 
 from ensemble import kernels, sphere
@@ -23,6 +20,7 @@ from ensemble.beams import gaussian_beam
 from ensemble.generators import GaussianSI, toy_spectrum
 from ensemble.masks import Footprint, galactic_cut
 from ensemble.statistics import Thresholds, kernel_arguments, measure
+from machine import describe
 
 NSIDE = 128
 LMAX = 383
@@ -79,17 +77,6 @@ def timed(fn, repeats: int, per: int = 1) -> tuple[float, float]:
     return 1e3 * float(np.median(times)) / per, 1e3 * min(times) / per
 
 
-def machine() -> str:
-    model = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            model = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return (f"cpus {os.cpu_count()} ({model}); python {platform.python_version()}, "
-            f"numpy {np.__version__}, numba {numba.__version__}")
-
-
 def check_agreement(maps, footprint, thresholds) -> float:
     """Max relative difference (tensor and D tensor) between the naive version and the kernel
     over the maps ``(nsim, 3, npix)``; raises if the bin counts differ or it exceeds 1e-10."""
@@ -107,7 +94,7 @@ def check_agreement(maps, footprint, thresholds) -> float:
 
 
 def main(repeats: int) -> None:
-    print(f"machine: {machine()}; load average {os.getloadavg()[0]:.2f} (timings assume an idle machine)")
+    print(describe())
     print(f"maps: Nside {NSIDE}, lmax {LMAX}, {FWHM_ARCMIN / 60:g} deg FWHM SI Gaussian (toy spectrum); "
           f"33 thresholds in [-2, 2]; {repeats} repeats, ms per map (median / min)\n")
     generator = GaussianSI(toy_spectrum(LMAX), NSIDE, root_seed=1, bl=gaussian_beam(FWHM_ARCMIN, LMAX), lmax=LMAX)

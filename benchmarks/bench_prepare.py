@@ -58,7 +58,9 @@ def main(argv=None) -> int:
     from ensemble import lookalike, readers
     from ensemble.beams import gaussian_beam
     from ensemble.prepare import PreparationConfig, e_transfer, prepare_e
+    from machine import describe
 
+    print(describe())
     nside, cfg = args.nside, PreparationConfig(nside_out=128, fwhm_out_arcmin=60.0, nthreads=args.nthreads)
     lmax, fwhm_in = cfg.ell_max, 5.0
     tmp = Path(tempfile.mkdtemp(prefix="bench_prepare-"))

@@ -340,7 +340,14 @@ def sum_simulation(parts: list[StokesMaps]) -> StokesMaps:
     if len({m.nside for m in parts}) > 1:
         raise FitsFormatError(f"simulation {sim}: Nside differs between {files} ({[m.nside for m in parts]})")
     bad = [m.bad for m in parts if m.bad is not None]
-    return StokesMaps(sum(m.q for m in parts), sum(m.u for m in parts), parts[0].nside,
+
+    def total(maps):  # one new array, no temporaries
+        out = np.array(maps[0], dtype=np.float64)
+        for m in maps[1:]:
+            out += m
+        return out
+
+    return StokesMaps(total([m.q for m in parts]), total([m.u for m in parts]), parts[0].nside,
                       bad=np.logical_or.reduce(bad) if bad else None, attrs={"files": files, "sim": sim})
 
 
