@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ensemble import beams, generators, masks, spectra, statistics
+from ensemble import beams, generators, inference, masks, spectra, statistics
 
 NSIDE, LMAX, NSIM = 128, 383, 300
 
@@ -33,3 +33,14 @@ def test_median_d_full_sky_and_weighted_cut(lcdm_maps):
                              directions_nside=None)
     assert float(np.median(full.D)) == pytest.approx(1.02, abs=0.01)
     assert float(np.median(cut.D)) == pytest.approx(1.02, abs=0.015)
+
+
+@pytest.mark.slow
+def test_alpha_at_zero_threshold_follows_the_published_beta(lcdm_maps):
+    """METHOD.md §6: α(0) over SI maps is Beta-distributed, a ≈ 170–180, b ≈ 3.3–3.5 (10000 maps).
+    With 300 maps the fit scatters by about ±20 in a and ±0.25 in b; b/(a + b) tracks 1 − ⟨α⟩."""
+    ds = statistics.measure(lcdm_maps, masks.Footprint.full_sky(NSIDE), statistics.Thresholds((0.0,), 0.2),
+                            directions_nside=None)
+    fit = inference.beta_fit(ds.alpha).isel(nu=0)
+    assert float(fit.beta_ks_p) > 0.01
+    assert 140 < float(fit.beta_a) < 240 and 2.7 < float(fit.beta_b) < 4.3
