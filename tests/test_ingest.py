@@ -4,11 +4,6 @@
 import collections
 import os
 import shutil
-import signal
-import subprocess
-import sys
-import textwrap
-import time
 
 import healpy as hp
 import numpy as np
@@ -18,6 +13,8 @@ import zarr
 
 from ensemble import cli, config, ingest, lookalike, readers, store
 from ensemble.prepare import prepare_e
+
+from .kill import run_and_kill
 
 NSIDE_IN, NSIDE_OUT, NSIMS, MISSING = 64, 32, 13, 5  # 12 CMB+noise pairs: CMB 5 is missing
 PAIRS = [k for k in range(NSIMS) if k != MISSING]
@@ -132,16 +129,7 @@ def test_resume_after_sigkill_prepares_only_the_rest(tmp_path, datadir, built):
     path = tmp_path / "maps.zarr"
     cfg_path = write_config(tmp_path / "run.yaml", run_config(datadir, {"cmb+noise": path},
                                                                sims={"start": 0, "stop": NSIMS}))
-    proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(SLOW_INGEST.format(config=cfg_path))])
-    deadline, done = time.time() + 60, 0
-    while time.time() < deadline and proc.poll() is None:
-        if (path / "complete" / "zarr.json").exists():
-            done = int(zarr.open_array(path / "complete", mode="r")[:].sum())
-            if done >= 4:
-                break
-        time.sleep(0.02)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    run_and_kill(SLOW_INGEST.format(config=cfg_path), path, complete_at_least=4)
     group = zarr.open_group(path, mode="r")
     sims, complete = group["sim"][:], group["complete"][:]  # a kill mid-append may leave them unequal
     n = min(sims.size, complete.size)

@@ -1,17 +1,14 @@
 """Map stores: regeneration, append, resume after SIGKILL, attribute mismatches."""
 
 import os
-import signal
-import subprocess
-import sys
-import textwrap
-import time
 
 import numpy as np
 import pytest
 import zarr
 
 from ensemble import generators, store
+
+from .kill import run_and_kill
 
 NSIDE, LMAX = 16, 47
 EXPECT = {"nside": NSIDE, "lmax": LMAX, "fwhm_arcmin": 30.0, "units": "dimensionless"}
@@ -141,8 +138,8 @@ def test_other_generator_seed_is_an_error(tmp_path):
 
 SLOW_BUILD = """
 import sys, time
-sys.path.insert(0, {tests!r})
-import test_store
+sys.path.insert(0, {root!r})
+from tests import test_store
 
 gen = test_store.make_generator()
 draw_batch = gen.draw_batch
@@ -161,18 +158,8 @@ test_store.store.build_map_store({path!r}, gen, range(128), expect=test_store.EX
 
 def test_resume_after_sigkill(tmp_path):
     path = tmp_path / "maps.zarr"
-    script = SLOW_BUILD.format(tests=os.path.dirname(__file__), path=str(path))
-    proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(script)])
-    deadline = time.time() + 60
-    done = 0
-    while time.time() < deadline and proc.poll() is None:
-        if (path / "complete").exists():
-            done = int(zarr.open_array(path / "complete", mode="r")[:].sum())
-            if done >= 40:
-                break
-        time.sleep(0.02)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    script = SLOW_BUILD.format(root=os.path.dirname(os.path.dirname(__file__)), path=str(path))
+    run_and_kill(script, path, complete_at_least=40)
     complete = zarr.open_array(path / "complete", mode="r")[:]
     assert 40 <= complete.sum() < 128, "the kill must land mid-build"
     pending = [lo for lo, _ in store.pending_chunks(complete, 8)]
