@@ -18,7 +18,11 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from ensemble import generators, masks, measure, sphere, statistics
+from ensemble import generators, masks, sphere, statistics
+from ensemble import pipeline as ensemble_pipeline
+from ensemble.compute import Executor
+from ensemble.ensembles import Generated
+from ensemble.measurement import MeasurementSpec
 from machine import describe
 
 NSIDE, LMAX, CHUNK = 128, 383, 16
@@ -70,10 +74,9 @@ def transforms(gen, nsim: int, threads: int) -> float:
 def pipeline(gen, footprint, thresholds, nsim: int, client=None, threads: int = 2) -> float:
     """Streamed generate → measure → result store; ms/sim."""
     with tempfile.TemporaryDirectory() as tmp:
-        source = measure.StreamSource(gen, range(nsim), {"nside": NSIDE, "lmax": LMAX})
         start = time.perf_counter()
-        measure.measure_ensemble(source, f"{tmp}/r.zarr", footprint, thresholds, chunk_size=CHUNK, client=client,
-                                 num_threads=threads, progress=False)
+        ensemble_pipeline.measure(Generated(gen, range(nsim)), f"{tmp}/r.zarr", MeasurementSpec(footprint, thresholds),
+                                  chunk_size=CHUNK, executor=Executor(client, threads, progress=False))
         return (time.perf_counter() - start) / nsim * 1e3
 
 

@@ -62,7 +62,7 @@ def naive_args(footprint, thresholds) -> tuple:
 
 
 def kernel_args(block, footprint, thresholds) -> tuple:
-    """Arguments of ``kernels.fused_batch_tensors`` exactly as ``statistics._block_tensors``
+    """Arguments of ``kernels.fused_batch_tensors`` exactly as ``statistics._measure_block``
     builds them from a block ``(nsim, 3, npix)``."""
     return (np.ascontiguousarray(block), *kernel_arguments(footprint, thresholds))
 

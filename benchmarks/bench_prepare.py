@@ -3,7 +3,7 @@
 Writes a look-alike FFP10 CMB simulation file at Nside 2048 (``dx12_v3_smica_cmb_mc_00000_raw.fits``,
 NESTED, K_CMB) into a temporary directory (deleted afterwards), then times, in one process:
 
-* the file read (:func:`ensemble.readers.read_qu`: FITS columns, unit scaling, NESTED → RING);
+* the file read (:func:`ensemble.planck.read_qu`: FITS columns, unit scaling, NESTED → RING);
 * :func:`ensemble.prepare.prepare_e` (``nside_out=128``, 60′, lmax 383, ducc0 ``nthreads``)
   for niter = 3 (the default), 2, 1, 0, with the relative rms difference of each from niter 3;
 * healpy: ``map2alm([T, Q, U], pol=True, lmax=383, iter=3)`` + the same transfer (``almxfl``)
@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     import healpy as hp
     import numpy as np
 
-    from ensemble import lookalike, readers
+    from ensemble import healpix_fits, lookalike, planck
     from ensemble.beams import gaussian_beam
     from ensemble.prepare import PreparationConfig, e_transfer, prepare_e
     from machine import describe
@@ -68,14 +68,13 @@ def main(argv=None) -> int:
         start = time.perf_counter()
         rng = np.random.default_rng([2026, 1, 0])
         iqu = lookalike.sky_iqu(nside, rng, fwhm_arcmin=fwhm_in) + lookalike.white_noise(nside, rng, 40.0)
-        path = lookalike.write_healpix_table(tmp / readers.CMB_PATTERN.format(method="smica", k=0),
-                                             dict(zip(lookalike.COMP_MAP_COLUMNS[:3], iqu * 1e-6)),
-                                             extname="xtension")
+        path = healpix_fits.write_healpix_table(tmp / planck.CMB_PATTERN.format(method="smica", k=0),
+                                                dict(zip(planck.COMP_MAP_COLUMNS[:3], iqu * 1e-6)))
         del iqu
         print(f"wrote {path.name} (Nside {nside}, {path.stat().st_size / 1e9:.2f} GB) in "
               f"{time.perf_counter() - start:.1f} s; {args.nthreads} threads, best of {args.repeat}")
 
-        t_read, maps = _best(lambda: readers.read_qu(path, intensity=True), args.repeat)
+        t_read, maps = _best(lambda: planck.read_qu(path, intensity=True), args.repeat)
         print(f"read (Q, U and I, to RING, muK):            {t_read:7.2f} s   peak RSS {_peak_gb():.2f} GB")
         beam = gaussian_beam(fwhm_in, 4 * nside, spin=2)
         reference = None

@@ -1,162 +1,103 @@
-"""Command-line interface: ``ensemble <command>``."""
+"""Command-line interface: ``ensemble <command>``. It parses arguments, builds the run's objects
+(:mod:`ensemble.runs`) and calls the steps of :mod:`ensemble.pipeline`."""
 
 from __future__ import annotations
 
 import argparse
 import sys
-
-import numpy as np
-
-
-def _demo(args) -> int:
-    from . import beams, generators, inference, masks, spectra, statistics
-
-    nside, lmax = args.nside, 3 * args.nside - 1
-    cl = spectra.planck2018_lcdm("EE", lmax)
-    bl = beams.gaussian_beam(args.fwhm_arcmin, lmax, spin=2)
-    footprint = masks.Footprint(masks.galactic_cut(nside, args.galactic_cut), name=f"|b|>{args.galactic_cut:g}")
-    thresholds = statistics.Thresholds.uniform(-2, 2, args.thresholds)
-    ensemble = generators.GaussianSI(cl, nside, root_seed=args.seed, bl=bl)
-    maps = {
-        "SI map": generators.GaussianSI(cl, nside, root_seed=args.seed + 1, bl=bl),
-        "planted": generators.PlantedAnisotropy(cl, nside, args.strength, root_seed=args.seed + 1, bl=bl),
-    }
-    print(f"Planck 2018 LCDM EE, Nside {nside}, lmax {lmax}, {args.fwhm_arcmin:g}' FWHM, mask {footprint.name} "
-          f"(f_sky {footprint.fsky:.3f}), {len(thresholds.nu)} thresholds (dnu {thresholds.dnu:g}), "
-          f"{args.nsims} SI simulations")
-    sims = statistics.measure(ensemble.draw_batch(range(args.nsims)), footprint, thresholds, directions_nside=None)
-    results = {}
-    for name, gen in maps.items():
-        observed = statistics.measure(gen.draw(0), footprint, thresholds, directions_nside=None)
-        results[name] = inference.infer(observed, sims, beta=False)
-    sim_alpha = next(iter(results.values())).alpha
-    print(f"{'nu':>6} {'sims: median':>13} {'68% limits':>17} " + " ".join(f"{n:>10}" for n in results))
-    for k, nu in enumerate(thresholds.nu):
-        med, low, high = (float(sim_alpha.sel(result=r)[k]) for r in ("median", "low", "high"))
-        row = " ".join(f"{float(r.alpha.sel(result='value')[k]):10.4f}" for r in results.values())
-        print(f"{nu:6.3f} {med:13.4f}   [{low:.4f}, {high:.4f}] {row}")
-    for label, pick in [
-        ("alpha Fisher p", lambda r: float(r.alpha_fisher_p)),
-        ("alpha calibrated p", lambda r: float(r.alpha_calibrated_p)),
-        ("D", lambda r: float(r.D.sel(result="value"))),
-        ("D p", lambda r: float(r.D.sel(result="p"))),
-    ]:
-        print(f"{label:>39} " + " ".join(f"{pick(r):10.4g}" for r in results.values()))
-    print(f"{'D of the simulations: median':>39} {float(sims.D.median()):10.4f}")
-    return 0
+import warnings
+from pathlib import Path
 
 
-def _run_config(args):
-    """The run config with the command-line overrides (scheduler, chunk size)."""
+def _config(args):
+    """The run config with the command-line overrides (scheduler)."""
     from .config import ComputeConfig, load_config
 
     cfg = load_config(args.config)
-    if args.scheduler:
+    if getattr(args, "scheduler", None):
         compute = ComputeConfig(**{**cfg.compute.model_dump(), "scheduler": args.scheduler})
         cfg = cfg.model_copy(update={"compute": compute})
     return cfg
 
 
-def _reporting_errors(handler):
-    """Print a configuration or store error as one line on stderr (exit status 2)."""
-
-    def run(args) -> int:
-        try:
-            return handler(args)
-        except (ValueError, FileNotFoundError, RuntimeError) as exc:
-            print(f"ensemble {args.command}: error: {exc}", file=sys.stderr)
-            return 2
-
-    return run
+def _section(cfg, name: str, path):
+    section = getattr(cfg, name)
+    if section is None:
+        raise ValueError(f"config {path}: no '{name}' section")
+    return section
 
 
-def _observed(cfg, observed_cfg):
-    from .config import build_generator
+def _executor(cfg, args):
+    from .compute import scheduler
 
-    if observed_cfg is None:
-        return None
-    gen = build_generator(observed_cfg.generator(cfg.generator))
-    return gen, observed_cfg.sim
+    return scheduler(**cfg.compute.settings(), progress=not args.quiet)
 
 
-@_reporting_errors
+def _demo(args) -> int:
+    from . import pipeline
+    from .compute import Executor
+
+    print(pipeline.demo(nside=args.nside, fwhm_arcmin=args.fwhm_arcmin, galactic_cut=args.galactic_cut,
+                        thresholds=args.thresholds, strength=args.strength, nsims=args.nsims, seed=args.seed,
+                        executor=Executor(progress=False)))
+    return 0
+
+
 def _simulate(args) -> int:
-    from . import compute, store
-    from .config import build_generator
+    from . import pipeline, runs
 
-    cfg = _run_config(args)
-    if cfg.simulate is None:
-        raise ValueError(f"config {args.config}: no 'simulate' section")
-    sim = cfg.simulate
-    observed = _observed(cfg, sim.observed)
-    if observed is not None:
-        gen, i = observed
-        observed = (gen.draw(i), {**gen.attrs(), "observed_sim": i})
-    with compute.scheduler(cfg.compute) as client:
-        written = store.build_map_store(
-            sim.store, build_generator(cfg.generator), sim.sims.ids(), expect=cfg.generator.expect(),
-            chunk_size=args.chunk_size or sim.chunk_size, observed=observed,
-            config=cfg.model_dump(mode="json", include={"generator", "simulate"}), client=client,
-            num_threads=cfg.compute.num_threads, progress=not args.quiet)
+    cfg = _config(args)
+    sim = _section(cfg, "simulate", args.config)
+    ensemble = runs.generated(cfg, sim.sims.ids())
+    with _executor(cfg, args) as executor:
+        written = pipeline.simulate(ensemble, sim.store, chunk_size=args.chunk_size or sim.chunk_size,
+                                    executor=executor, config=runs.recorded(cfg, "generator", "simulate"))
     if not args.quiet:
         print(f"map store {sim.store}: sims {sim.sims.start}..{sim.sims.stop - 1}, wrote {len(written)} chunks")
     return 0
 
 
-@_reporting_errors
 def _measure(args) -> int:
-    from . import compute, measure
-    from .config import build_generator
+    from . import pipeline, runs
 
-    cfg = _run_config(args)
-    m = cfg.measure
-    if m is None:
-        raise ValueError(f"config {args.config}: no 'measure' section")
-    chunk = args.chunk_size or m.chunk_size
-    if m.source == "store":
-        path = m.store or (cfg.simulate.store if cfg.simulate else None)
-        if path is None:
-            raise ValueError(f"config {args.config}: measure.store (or simulate.store) is required for source: store")
-        source = measure.StoreSource(path, cfg.generator.expect())
-    else:
-        sims = m.sims or (cfg.simulate.sims if cfg.simulate else None)
-        if sims is None:
-            raise ValueError(f"config {args.config}: measure.sims (or simulate.sims) is required for source: stream")
-        observed = _observed(cfg, cfg.simulate.observed if cfg.simulate else None)
-        source = measure.StreamSource(build_generator(cfg.generator), sims.ids(), cfg.generator.expect(),
-                                      observed=observed, chunk=chunk or 16)
-    with compute.scheduler(cfg.compute) as client:
-        done = measure.measure_ensemble(
-            source, m.results, m.mask.build(source.nside), m.thresholds.build(), group=m.group,
-            directions_nside=m.directions_nside, chunk_size=chunk,
-            config=cfg.model_dump(mode="json", include={"generator", "measure"}), client=client,
-            num_threads=cfg.compute.num_threads, progress=not args.quiet)
+    cfg = _config(args)
+    m = _section(cfg, "measure", args.config)
+    ensemble = runs.measured_ensemble(cfg)
+    spec = runs.spec(m, ensemble.nside)
+    with _executor(cfg, args) as executor:
+        written = pipeline.measure(ensemble, m.results, spec, group=m.group, chunk_size=args.chunk_size or m.chunk_size,
+                                   executor=executor, config=runs.recorded(cfg, "generator", "measure"))
     if not args.quiet:
-        print(f"result store {m.results} group {m.group!r}: {source.sims.size} sims, measured {len(done)} chunks")
+        print(f"result store {m.results} group {m.group!r}: {ensemble.sims.size} sims, measured {len(written)} chunks")
     return 0
 
 
-def _add_run_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("config", help="YAML run configuration (see configs/)")
-    parser.add_argument("--scheduler", help="threads | processes | tcp://host:port | jobqueue (overrides the config)")
-    parser.add_argument("--chunk-size", type=int, help="sims per chunk (overrides the config)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+def _ingest(args) -> int:
+    from . import pipeline, runs
+
+    cfg = _config(args)
+    ing = _section(cfg, "ingest", args.config)
+    ensembles = runs.prepared_ensembles(cfg)
+    with _executor(cfg, args) as executor:
+        reports = pipeline.ingest(ensembles, ing.stores, ing.ids(), skip_bad_files=ing.skip_bad_files,
+                                  executor=executor, config=runs.recorded(cfg, "source", "ingest"))
+    for r in reports:
+        extra = f", {len(r.unavailable)} requested not offered by the source" if r.unavailable else ""
+        print(f"map store {r.path} ({r.kind}): {r.held} sims, prepared {len(r.prepared)} now{extra}")
+    return 0
 
 
 def _results_target(args):
     """``(config or None, result store, group or None)`` of ``infer`` / ``report``: the target
     is a YAML run config (its ``measure.results`` and ``measure.group``) or a result store."""
-    from pathlib import Path
-
     from .config import load_config
 
     target = Path(args.target)
     if not target.is_file():
         return None, target, args.group
     cfg = load_config(target)
-    if cfg.measure is None:
-        raise ValueError(f"config {target}: no 'measure' section (it names the result store)")
-    return cfg, cfg.measure.results, args.group or cfg.measure.group
+    m = _section(cfg, "measure", target)
+    return cfg, m.results, args.group or m.group
 
 
 def _infer_options(args, cfg) -> dict:
@@ -168,101 +109,52 @@ def _infer_options(args, cfg) -> dict:
     return InferConfig(**{**base, **{k: v for k, v in given.items() if v is not None}}).model_dump()
 
 
-def _run_inference(cfg, results, group, options):
-    from . import report
-
-    config = cfg.model_dump(mode="json", include={"generator", "measure", "infer"}) if cfg else None
-    return report.infer_store(results, group, **options, config=config)
-
-
-@_reporting_errors
 def _infer(args) -> int:
-    from . import report
+    from . import pipeline, report, runs
 
     cfg, results, group = _results_target(args)
-    ds = _run_inference(cfg, results, group, _infer_options(args, cfg))
+    ds = pipeline.infer(results, group, **_infer_options(args, cfg),
+                        config=runs.recorded(cfg, "generator", "measure", "infer") if cfg else None)
     if not args.quiet:
-        numbers = report.summary(ds)
-        print(f"inference {numbers['results_store']}/inference: {numbers['n_sims']} sims, "
-              f"alpha Fisher p {numbers['alpha_fisher_p']:.4g}, calibrated p {numbers['alpha_calibrated_p']:.4g}, "
-              f"D {numbers['D']:.4g} (p {numbers['D_p']:.4g}, sims' median {numbers['D_median_sims']:.4g})")
+        n = report.summary(ds)
+        print(f"inference {n['results_store']}/inference: {n['n_sims']} sims, alpha Fisher p {n['alpha_fisher_p']:.4g}, "
+              f"calibrated p {n['alpha_calibrated_p']:.4g}, D {n['D']:.4g} (p {n['D_p']:.4g}, "
+              f"sims' median {n['D_median_sims']:.4g})")
     return 0
 
 
-@_reporting_errors
-def _query(args) -> int:
-    from . import query
-
-    names = [n.strip() for v in args.var or [] for n in v.split(",") if n.strip()] or None
-    ds = query.select(query.open_any(args.store, args.group, args.part), names, sim=args.sim, nu=args.nu)
-    print(query.to_json(ds) if args.json else query.to_table(ds))
-    return 0
-
-
-def _report_maps(args, cfg, rep):
-    """The map store of the spectra: the option, the config's, or the measured store if it exists."""
-    from pathlib import Path
-
-    if args.maps or rep.maps:
-        return Path(args.maps or rep.maps)
-    if cfg is None or cfg.measure.source != "store":
-        return None
-    path = cfg.measure.store or (cfg.simulate.store if cfg.simulate else None)
-    return path if path is not None and Path(path).exists() else None
-
-
-@_reporting_errors
 def _report(args) -> int:
-    from pathlib import Path
-
-    from . import masks, query, report
+    from . import masks, pipeline, query, runs
     from .config import ReportConfig
 
     cfg, results, group = _results_target(args)
     group = query.resolve_group(results, group)
     rep = cfg.report if cfg else ReportConfig()
-    if args.reinfer or "inference" not in query.groups(results)[group]:
-        _run_inference(cfg, results, group, _infer_options(args, cfg))
-    nside = int(query.open_any(results, group, "sims").attrs["nside"])
+    nside = int(query.open_part(results, group, "sims").attrs["nside"])
     if cfg is not None:
-        footprint = cfg.measure.mask.build(nside)
-    elif args.galactic_cut is not None:
-        footprint = masks.Footprint(masks.galactic_cut(nside, args.galactic_cut), name=f"|b|>{args.galactic_cut:g}")
+        footprint = runs.footprint(cfg.measure.mask, nside)
+        maps = args.maps or rep.maps or runs.measured_store(cfg)
     else:
-        footprint = None
-    results_path = Path(results)
-    out = Path(args.out or rep.out or results_path.with_name(f"{results_path.stem}-report") / group)
-    written = report.write_report(
-        results, group, out, maps=_report_maps(args, cfg, rep), footprint=footprint,
-        spectra_sims=args.spectra_sims or rep.spectra_sims, apodization_deg=rep.apodization_deg,
-        alpha_nu=rep.alpha_nu)
+        footprint = None if args.galactic_cut is None else masks.Footprint(
+            masks.galactic_cut(nside, args.galactic_cut), name=f"|b|>{args.galactic_cut:g}")
+        maps = args.maps
+    maps = Path(maps) if maps is not None and Path(maps).exists() else None
+    out = Path(args.out or rep.out or Path(results).with_name(f"{Path(results).stem}-report") / group)
+    written = pipeline.report(results, group, out, maps=maps, footprint=footprint,
+                              spectra_sims=args.spectra_sims or rep.spectra_sims, apodization_deg=rep.apodization_deg,
+                              alpha_nu=rep.alpha_nu, reinfer=args.reinfer, infer_options=_infer_options(args, cfg),
+                              config=runs.recorded(cfg, "generator", "measure", "infer") if cfg else None)
     if not args.quiet:
         print(f"report of {results}/{group} in {out}: " + ", ".join(p.name for p in written))
     return 0
 
 
-def _add_infer_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("target", help="YAML run configuration, or a result store")
-    parser.add_argument("--group", help="result group (default: the config's, or the store's only group)")
-    parser.add_argument("--estimator", choices=("add-one", "exact"), help="p-value estimator (overrides the config)")
-    parser.add_argument("--limits", choices=("index", "quantile"), help="68%% limits (overrides the config)")
-    parser.add_argument("--nu-range", type=float, nargs=2, metavar=("LOW", "HIGH"),
-                        help="thresholds combined into one p-value (overrides the config)")
-    parser.add_argument("--quiet", action="store_true", help="print nothing on success")
+def _query(args) -> int:
+    from . import query
 
-
-@_reporting_errors
-def _ingest(args) -> int:
-    from . import compute, ingest
-
-    cfg = _run_config(args)
-    if cfg.ingest is None:
-        raise ValueError(f"config {args.config}: no 'ingest' section")
-    with compute.scheduler(cfg.compute) as client:
-        reports = ingest.ingest(cfg, client, num_threads=cfg.compute.num_threads, progress=not args.quiet)
-    for r in reports:
-        extra = f", {len(r.unavailable)} requested not offered by the source" if r.unavailable else ""
-        print(f"map store {r.path} ({r.kind}): {r.held} sims, prepared {len(r.prepared)} now{extra}")
+    names = [n.strip() for v in args.var or [] for n in v.split(",") if n.strip()] or None
+    ds = query.select(query.open_part(args.store, args.group, args.part), names, sim=args.sim, nu=args.nu)
+    print(query.to_json(ds) if args.json else query.to_table(ds))
     return 0
 
 
@@ -273,6 +165,14 @@ def _sources(args) -> int:
     widths = [max(len(row[k]) for row in rows) for k in range(2)]
     for name, module, description in rows:
         print(f"{name:<{widths[0]}}  {module:<{widths[1]}}  {description}")
+    return 0
+
+
+def _generators(args) -> int:
+    from .generators import available_generators
+
+    for name, ep in sorted(available_generators().items()):
+        print(f"{name:<16}  {ep.value}")
     return 0
 
 
@@ -287,50 +187,38 @@ def _lookalikes(args) -> int:
 
 
 def _sensitivity(args) -> int:
-    import json
-    from pathlib import Path
+    from . import pipeline
+    from .compute import Executor
 
-    from . import generators, masks, plots, sensitivity, statistics, store
-
-    nside = args.nside
-    if args.dust:
-        signal = sensitivity.dust_template_maps(args.dust, nside, args.fwhm_arcmin, args.dust_fwhm_arcmin)
-        source = f"dust template {args.dust}"
-    else:
-        rng = np.random.default_rng([args.seed, 0])
-        signal = sensitivity.smooth_to_maps(sensitivity.synthetic_dust_alm(nside, rng, args.anisotropy), nside,
-                                            args.fwhm_arcmin)
-        source = f"synthetic dust-like nSI map (anisotropy {args.anisotropy:g})"
-    cut = {"threshold": args.std_threshold} if args.std_threshold is not None else {"fsky": args.fsky}
-    mask = sensitivity.std_mask(signal[0], 16, **cut)
-    footprint = masks.Footprint(mask, name=f"dust std mask ({', '.join(f'{k} {v:g}' for k, v in cut.items())})")
-    study = sensitivity.SensitivityStudy(
-        signal, footprint, statistics.Thresholds.uniform(-2, 2, args.thresholds), gammas=tuple(args.gamma),
-        nsims=args.nsims, fwhm_arcmin=args.fwhm_arcmin, root_seed=args.seed)
-    result = study.run(progress=not args.quiet).assign_attrs(signal=source)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    store.write_dataset(result, out / "sensitivity.zarr")
-    for name, ax in plots.sensitivity_figures(result).items():
-        plots.save(ax, out / f"{name}.png")
-    panels, noise = {}, study.noise()
-    for gamma, cl in zip(result.gamma.values, result.cl.values):
-        label = "no noise" if np.isinf(gamma) else f"gamma = {gamma:g}"
-        panels[f"nSI map + noise, {label}"] = study.noisy_map(gamma, noise)[0]
-        panels[f"SI simulation, {label}"] = generators.GaussianSI(cl, nside, root_seed=args.seed).draw(0)[0]
-    plots.save(plots.sky_figure(panels, footprint.mask), out / "sensitivity_maps.png")
-    rows = [{"gamma": float(g), "alpha_fisher_p": float(result.alpha_fisher_p.sel(gamma=g)),
-             "alpha_calibrated_p": float(result.alpha_calibrated_p.sel(gamma=g)),
-             "D": float(result.D.sel(gamma=g, result="value")), "D_p": float(result.D.sel(gamma=g, result="p"))}
-            for g in result.gamma.values]
-    (out / "summary.json").write_text(json.dumps({"signal": source, "fsky": footprint.fsky, "nsims": args.nsims,
-                                                  "rows": rows}, indent=2))
-    print(f"{source}; mask f_sky {footprint.fsky:.3f}; {args.nsims} SI simulations per gamma")
+    summary = pipeline.sensitivity(
+        args.out, dust=args.dust, dust_fwhm_arcmin=args.dust_fwhm_arcmin, anisotropy=args.anisotropy, nside=args.nside,
+        fwhm_arcmin=args.fwhm_arcmin, gammas=args.gamma, nsims=args.nsims, thresholds=args.thresholds,
+        fsky=args.fsky, std_threshold=args.std_threshold, seed=args.seed, executor=Executor(progress=not args.quiet))
+    print(f"{summary['signal']}; mask f_sky {summary['fsky']:.3f}; {args.nsims} SI simulations per gamma")
     print(f"{'gamma':>8} {'alpha Fisher p':>15} {'calibrated p':>13} {'D':>8} {'D p':>8}")
-    for r in rows:
-        print(f"{r['gamma']:8g} {r['alpha_fisher_p']:15.3g} {r['alpha_calibrated_p']:13.3g} {r['D']:8.3f} {r['D_p']:8.3g}")
-    print(f"written: {out}/sensitivity.zarr, sensitivity_{{alpha,D,spectra,maps}}.png, summary.json")
+    for r in summary["rows"]:
+        print(f"{r['gamma']:8g} {r['alpha_fisher_p']:15.3g} {r['alpha_calibrated_p']:13.3g} {r['D']:8.3f} "
+              f"{r['D_p']:8.3g}")
+    print(f"written: {args.out}/sensitivity.zarr, sensitivity_{{alpha,D,spectra,maps}}.png, summary.json")
     return 0
+
+
+def _add_run_options(parser: argparse.ArgumentParser, chunks: bool = True) -> None:
+    parser.add_argument("config", help="YAML run configuration")
+    parser.add_argument("--scheduler", help="threads | processes | tcp://host:port | jobqueue (overrides the config)")
+    if chunks:
+        parser.add_argument("--chunk-size", type=int, help="sims per chunk (overrides the config)")
+    parser.add_argument("--quiet", action="store_true", help="no progress")
+
+
+def _add_infer_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("target", help="YAML run configuration, or a result store")
+    parser.add_argument("--group", help="result group (default: the config's, or the store's only group)")
+    parser.add_argument("--estimator", choices=("add-one", "exact"), help="p-value estimator (overrides the config)")
+    parser.add_argument("--limits", choices=("index", "quantile"), help="68%% limits (overrides the config)")
+    parser.add_argument("--nu-range", type=float, nargs=2, metavar=("LOW", "HIGH"),
+                        help="thresholds combined into one p-value (overrides the config)")
+    parser.add_argument("--quiet", action="store_true", help="print nothing on success")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -351,20 +239,14 @@ def build_parser() -> argparse.ArgumentParser:
     measure = sub.add_parser("measure", help="measure a map store or a streamed generator into a result store")
     _add_run_options(measure)
     measure.set_defaults(func=_measure)
+    ingest = sub.add_parser("ingest", help="prepare a source's observed map and simulations into map stores "
+                                           "(resumable)")
+    _add_run_options(ingest, chunks=False)
+    ingest.set_defaults(func=_ingest)
     infer = sub.add_parser("infer", help="p-values, limits and combined p-values of a result group, "
                                          "written to <results>/<group>/inference")
     _add_infer_options(infer)
     infer.set_defaults(func=_infer)
-    query = sub.add_parser("query", help="print variables of a result group by label (table or JSON)")
-    query.add_argument("store", help="result store")
-    query.add_argument("--group", help="result group (default: the store's only group)")
-    query.add_argument("--part", choices=("sims", "observed", "inference"), default="inference")
-    query.add_argument("--var", action="append", help="variable(s), repeatable or comma-separated "
-                                                        "(default: alpha, p-values, D)")
-    query.add_argument("--sim", help="simulation ids: 3 or 3:5 (ids 3 and 4)")
-    query.add_argument("--nu", help="thresholds: 0 (the nearest) or -1:1 (all in [-1, 1])")
-    query.add_argument("--json", action="store_true", help="JSON instead of a text table")
-    query.set_defaults(func=_query)
     report = sub.add_parser("report", help="figures (PNG) and summary of a result group")
     _add_infer_options(report)
     report.add_argument("--out", help="output directory (default: <results>-report/<group>)")
@@ -374,14 +256,20 @@ def build_parser() -> argparse.ArgumentParser:
                                                            "(default: full sky)")
     report.add_argument("--reinfer", action="store_true", help="rerun the inference even if stored")
     report.set_defaults(func=_report)
-    ingest = sub.add_parser("ingest", help="prepare a source's observed map and simulations into map stores "
-                                           "(resumable)")
-    ingest.add_argument("config", help="YAML run configuration with 'source' and 'ingest' sections")
-    ingest.add_argument("--scheduler", help="threads | processes | tcp://host:port | jobqueue (overrides the config)")
-    ingest.add_argument("--quiet", action="store_true", help="no progress")
-    ingest.set_defaults(func=_ingest)
+    query = sub.add_parser("query", help="print variables of a result group by label (table or JSON)")
+    query.add_argument("store", help="result store")
+    query.add_argument("--group", help="result group (default: the store's only group)")
+    query.add_argument("--part", choices=("sims", "observed", "inference"), default="inference")
+    query.add_argument("--var", action="append", help="variable(s), repeatable or comma-separated "
+                                                        "(default: the statistics of the part)")
+    query.add_argument("--sim", help="simulation ids: 3 or 3:5 (ids 3 and 4)")
+    query.add_argument("--nu", help="thresholds: 0 (the nearest) or -1:1 (all in [-1, 1])")
+    query.add_argument("--json", action="store_true", help="JSON instead of a text table")
+    query.set_defaults(func=_query)
     sources = sub.add_parser("sources", help="list the map sources (built-in and plug-ins)")
     sources.set_defaults(func=_sources)
+    gens = sub.add_parser("generators", help="list the map generators (built-in and plug-ins)")
+    gens.set_defaults(func=_generators)
     lookalikes = sub.add_parser("lookalikes", help="write synthetic files in the Planck PR3 / FFP10 layouts")
     lookalikes.add_argument("outdir")
     lookalikes.add_argument("--nside", type=int, default=256)
@@ -409,9 +297,37 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _error_line(exc: BaseException) -> str:
+    """One line for an error: a file-system error names its path and its cause."""
+    if isinstance(exc, OSError) and exc.strerror:
+        where = exc.filename if exc.filename is not None else ""
+        return f"cannot write or read {where}: {exc.strerror}" if where else exc.strerror
+    return str(exc)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run a command; a failure is one line on stderr (exit 2), an interrupt exit 130."""
+    from .pipeline import Interrupted
+
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    label = f"ensemble {args.command}"
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        print(f"{label}: warning: {message}", file=sys.stderr)
+
+    with warnings.catch_warnings():
+        warnings.showwarning = show
+        try:
+            return args.func(args)
+        except Interrupted as exc:
+            print(f"{label}: {exc}", file=sys.stderr)
+            return 130
+        except KeyboardInterrupt:
+            print(f"{label}: interrupted; rerun the same command to resume", file=sys.stderr)
+            return 130
+        except (ValueError, KeyError, RuntimeError, OSError) as exc:
+            print(f"{label}: error: {_error_line(exc)}", file=sys.stderr)
+            return 2
 
 
 if __name__ == "__main__":

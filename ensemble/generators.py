@@ -1,10 +1,24 @@
-"""Random fields: SI Gaussian alms from a spectrum, and a planted anisotropy with the same C_l."""
+"""Random fields: SI Gaussian alms from a spectrum, a planted anisotropy with the same C_l, and
+the registry of generators by name.
+
+Generators are found through the entry-point group ``ensemble.generators`` (name → a factory
+``factory(*, nside, lmax, fwhm_arcmin, pixwin, root_seed, spectrum, units, **params)`` that
+returns a :class:`MapGenerator`); the built-ins are declared there by this package.
+"""
 
 from __future__ import annotations
 
+import inspect
+from functools import cached_property
+from importlib.metadata import entry_points
+from typing import Callable
+
 import numpy as np
 
+from .conventions import digest
 from .sphere import alm_lmax, alm_ls, alm_size
+
+ENTRY_POINT_GROUP = "ensemble.generators"
 
 
 def gaussian_alm(cl: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -83,8 +97,20 @@ class MapGenerator:
         return synthesis_with_derivatives(alms, self.nside, dtype=dtype).reshape(len(alms), 3, -1)
 
     def attrs(self) -> dict:
-        return {"generator": type(self).__name__, "nside": self.nside, "lmax": self.lmax,
-                "root_seed": self.root_seed}
+        """Every parameter of the generator, taken from its instance attributes (numbers and
+        strings as they are, arrays by their hash, generators inside it with their name as
+        prefix), so that no parameter that changes the maps can be left out."""
+        out = {"generator": type(self).__name__}
+        for key, value in vars(self).items():
+            if key.startswith("_") or isinstance(getattr(type(self), key, None), cached_property):
+                continue
+            if isinstance(value, (bool, int, float, str, np.generic)) or value is None:
+                out[key] = value.item() if isinstance(value, np.generic) else value
+            elif isinstance(value, np.ndarray):
+                out[f"{key}_sha256"] = digest(value)
+            elif isinstance(value, MapGenerator):
+                out.update({f"{key}_{k}": v for k, v in value.attrs().items()})
+        return out
 
 
 class GaussianSI(MapGenerator):
@@ -92,7 +118,7 @@ class GaussianSI(MapGenerator):
     (beam × pixel window, default 1) up to ``lmax``."""
 
     def __init__(self, cl: np.ndarray, nside: int, root_seed: int = 0, bl: np.ndarray | None = None,
-                 lmax: int | None = None, name: str = "gaussian-si"):
+                 lmax: int | None = None, name: str = "gaussian-si", units: str = "dimensionless"):
         self.nside = int(nside)
         self.lmax = int(lmax if lmax is not None else 3 * self.nside - 1)
         cl = np.asarray(cl, dtype=np.float64)[: self.lmax + 1]
@@ -101,13 +127,11 @@ class GaussianSI(MapGenerator):
         bl = np.ones(self.lmax + 1) if bl is None else np.asarray(bl, dtype=np.float64)[: self.lmax + 1]
         self.model_cl = cl * bl**2
         self.root_seed = int(root_seed)
-        self.name = name
+        self.spectrum = name
+        self.units = units
 
     def alm(self, sim: int) -> np.ndarray:
         return gaussian_alm(self.model_cl, self.rng(sim))
-
-    def attrs(self) -> dict:
-        return {**super().attrs(), "spectrum": self.name}
 
 
 class PlantedAnisotropy(GaussianSI):
@@ -115,10 +139,28 @@ class PlantedAnisotropy(GaussianSI):
 
     def __init__(self, cl, nside, strength: float, **kwargs):
         super().__init__(cl, nside, **kwargs)
-        self.strength = float(strength)
+        self.anisotropy_strength = float(strength)
 
     def alm(self, sim: int) -> np.ndarray:
-        return planted_anisotropy(super().alm(sim), self.strength)
+        return planted_anisotropy(super().alm(sim), self.anisotropy_strength)
 
-    def attrs(self) -> dict:
-        return {**super().attrs(), "anisotropy_strength": self.strength}
+
+def available_generators() -> dict[str, Callable]:
+    """``{name: factory}`` of every generator of the entry-point group ``ensemble.generators``."""
+    return {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
+
+
+def build_generator(kind: str, **settings) -> MapGenerator:
+    """The generator registered as ``kind``, built from ``settings`` (nside, lmax, fwhm_arcmin,
+    pixwin, root_seed, spectrum, units and the generator's own parameters); ValueError naming
+    an unknown kind or parameter."""
+    found = available_generators()
+    if kind not in found:
+        raise ValueError(f"unknown generator kind {kind!r}; known: {sorted(found)}")
+    factory = found[kind].load()
+    try:
+        inspect.signature(factory).bind(**settings)
+    except TypeError as exc:
+        accepted = [p for p in inspect.signature(factory).parameters if p not in settings]
+        raise ValueError(f"generator {kind!r}: {exc} (its parameters: {accepted})") from None
+    return factory(**settings)

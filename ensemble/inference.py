@@ -1,10 +1,13 @@
 """Inference against an ensemble (METHOD.md §6): limits, p-values, combined p-values, Beta fits.
 
-Every reduction runs over the ``sim`` dim of a measurement Dataset (numpy- or dask-backed,
-lazily: nothing is computed until asked) and compares it with the observed map's Dataset.
+Every statistic of :data:`ensemble.statistics.STATISTICS` with a p-value tail is reduced over
+the ``sim`` dim of a measurement Dataset (numpy- or dask-backed, lazily: nothing is computed
+until asked) and compared with the observed map's Dataset; those marked ``combine`` are also
+combined over thresholds, the one marked ``beta`` fitted.
 
 p-values
-    α at each ν: probability of a simulation lower than the data; D: higher than the data.
+    By the statistic's tail: ``"lower"`` (α, tr W1 at each ν), probability of a simulation
+    lower than the data; ``"upper"`` (D), higher than the data.
     ``"add-one"`` (default): (k + 1)/(N + 1), k = #{sims at least as extreme, ties included};
     never 0. ``"exact"``: k/N with k = #{sims strictly more extreme} (the paper's wording).
 Limits
@@ -23,6 +26,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.stats
 import xarray as xr
+
+from . import statistics
 
 RESULT = ["value", "median", "low", "high", "p"]
 ESTIMATORS = ("add-one", "exact")
@@ -80,28 +85,31 @@ def _reduce(observed: xr.DataArray, sims: xr.DataArray, *, tail: str, estimator:
     return out.assign_coords(result=RESULT)
 
 
-def _loo_fisher(alpha_sims: np.ndarray, estimator: str) -> np.ndarray:
+def _loo_fisher(values: np.ndarray, estimator: str) -> np.ndarray:
     """Fisher statistic −2 Σ ln p of every simulation against the others: ``(nsim,)``.
 
-    alpha_sims: ``(nsim, nnu)``; p per threshold with the same estimator over N − 1 others."""
-    n = alpha_sims.shape[0]
+    values: ``(nsim, nnu)``; p per threshold (of a lower value) with the same estimator over
+    the N − 1 others."""
+    n = values.shape[0]
     if estimator == "add-one":
-        at_most = scipy.stats.rankdata(alpha_sims, axis=0, method="max")  # includes itself
+        at_most = scipy.stats.rankdata(values, axis=0, method="max")  # includes itself
         p = at_most / n
     else:
-        below = scipy.stats.rankdata(alpha_sims, axis=0, method="min") - 1
+        below = scipy.stats.rankdata(values, axis=0, method="min") - 1
         p = below / (n - 1)
     with np.errstate(divide="ignore"):
         return -2.0 * np.log(p).sum(axis=1)
 
 
 def combine_thresholds(
-    observed: xr.DataArray, sims: xr.DataArray, p_observed: xr.DataArray, *, estimator: str = "add-one",
+    sims: xr.DataArray, p_observed: xr.DataArray, *, tail: str = "lower", estimator: str = "add-one",
 ) -> xr.Dataset:
     """Fisher and calibrated combined p-values over the ``nu`` of the inputs (scalars).
 
-    observed ``(nu)``, sims ``(sim, nu)``, p_observed ``(nu)``: computed eagerly (small)."""
-    sims_np = np.asarray(sims.transpose("sim", "nu").values, dtype=np.float64)
+    sims ``(sim, nu)``, p_observed ``(nu)`` the data's p-values with the same ``tail``:
+    computed eagerly (small)."""
+    sign = 1.0 if tail == "lower" else -1.0
+    sims_np = sign * np.asarray(sims.transpose("sim", "nu").values, dtype=np.float64)
     p_obs = np.asarray(p_observed.values, dtype=np.float64)
     fisher_obs = float(-2.0 * np.log(p_obs).sum()) if np.all(p_obs > 0) else np.inf
     fisher_p = float(scipy.stats.combine_pvalues(p_obs, method="fisher").pvalue)
@@ -149,6 +157,34 @@ def beta_fit(sims: xr.DataArray) -> xr.Dataset:
     )
 
 
+def require_complete(sims: xr.Dataset) -> None:
+    """ValueError unless every simulation of ``sims`` is measured (its ``complete`` flags, if any)."""
+    if "complete" not in sims.data_vars:
+        return
+    done = np.asarray(sims.complete.values, dtype=bool)
+    if not done.all():
+        ids = sims.sim.values[~done]
+        raise ValueError(f"{ids.size} of {done.size} simulations are not measured yet (ids {ids[:10].tolist()}"
+                         f"{', …' if ids.size > 10 else ''}); rerun `ensemble measure` with the same config to "
+                         "complete them")
+
+
+def _inferred(observed: xr.Dataset, sims: xr.Dataset) -> list:
+    """The statistics with a p-value tail held by both Datasets; ValueError for one held by only one."""
+    stats = []
+    for stat in statistics.inferred():
+        held = [stat.name in ds.data_vars for ds in (observed, sims)]
+        if held == [True, True]:
+            stats.append(stat)
+        elif any(held):
+            where = "simulations" if held[1] else "observed map"
+            raise ValueError(f"{stat.name!r} is measured for the {where} only: measure both alike")
+    if not stats:
+        raise ValueError(f"no statistic to infer: the measurements hold none of "
+                         f"{[s.name for s in statistics.inferred()]}")
+    return stats
+
+
 def infer(
     observed: xr.Dataset,
     sims: xr.Dataset,
@@ -161,38 +197,43 @@ def infer(
 ) -> xr.Dataset:
     """The paper's numbers for one observed map against an ensemble.
 
-    Returns ``alpha(nu, result)``, ``trace(nu, result)``, ``D(result)`` with result =
-    [value, median, low, high, p]; if ``combine``, the combined α p-values over ``nu_range``
-    (``alpha_fisher_p``, ``alpha_calibrated_p``), the threshold correlation matrix
-    ``alpha_correlation(nu, nu_)`` and, if ``beta``, Beta fits per threshold. Scalar
-    coordinates record the method choices. Lazy where the inputs are dask-backed unless
-    ``combine``, which needs the (small) α table in memory.
+    observed, sims: measurements (:func:`ensemble.statistics.measure`, or the ``observed`` and
+    ``sims`` parts of a result store, opened lazily: only the statistics inferred are read, and
+    every simulation must be ``complete``). Returns, for every statistic with a p-value tail,
+    ``<name>(..., result)`` with result = [value, median, low, high, p] (``alpha(nu, result)``,
+    ``trace(nu, result)``, ``D(result)``); if ``combine``, for those marked ``combine`` the
+    combined p-values over ``nu_range`` (``alpha_fisher_p``, ``alpha_calibrated_p``,
+    ``alpha_fisher_statistic``, ``alpha_fisher_ks``), the threshold correlation matrix
+    ``alpha_correlation(nu, nu_)`` and, if ``beta``, the Beta fits per threshold (``beta_a``,
+    ``beta_b``, ``beta_ks``, ``beta_ks_p``). Scalar coordinates record the method choices.
+    Lazy where the inputs are dask-backed (but for the flags ``complete``, read at once) unless
+    ``combine``, which loads the (small) tables.
     """
     if estimator not in ESTIMATORS:
         raise ValueError(f"p-value estimator {estimator!r}: expected one of {ESTIMATORS}")
     if limits not in LIMITS:
         raise ValueError(f"limits {limits!r}: expected one of {LIMITS}")
     check_compatible(observed, sims)
+    require_complete(sims)
+    stats = _inferred(observed, sims)
+    names = [s.name for s in stats]
+    observed, sims = observed[names], sims[names]
+    if combine:
+        observed, sims = observed.compute(), sims.compute()
     opts = {"estimator": estimator, "limits": limits}
-    out = xr.Dataset(
-        {
-            "alpha": _reduce(observed.alpha, sims.alpha, tail="lower", **opts),
-            "trace": _reduce(observed.trace, sims.trace, tail="lower", **opts),
-            "D": _reduce(observed.D, sims.D, tail="upper", **opts),
-        }
-    )
+    out = xr.Dataset({s.name: _reduce(observed[s.name], sims[s.name], tail=s.tail, **opts) for s in stats})
     out = out.assign_coords(
         pvalue_estimator=estimator, limits_method=limits, nsim=sims.sizes["sim"],
         nu_min=float(nu_range[0]), nu_max=float(nu_range[1]),
-    ).assign_attrs({**sims.attrs, "p_tail_alpha": "lower", "p_tail_D": "upper"})
+    ).assign_attrs({**sims.attrs, **{f"p_tail_{s.name}": s.tail for s in stats}})
     if not combine:
         return out
     sel = {"nu": slice(*nu_range)}
-    parts = combine_thresholds(
-        observed.alpha.sel(sel), sims.alpha.sel(sel), out.alpha.sel(result="p").sel(sel), estimator=estimator
-    )
-    out = out.merge(parts.rename({k: f"alpha_{k}" for k in parts.data_vars}))
-    out["alpha_correlation"] = threshold_correlation(sims.alpha)
-    if beta:
-        out = out.merge(beta_fit(sims.alpha), join="left")
+    for stat in (s for s in stats if s.combine):
+        parts = combine_thresholds(sims[stat.name].sel(sel), out[stat.name].sel(result="p").sel(sel),
+                                   tail=stat.tail, estimator=estimator)
+        out = out.merge(parts.rename({k: f"{stat.name}_{k}" for k in parts.data_vars}))
+        out[f"{stat.name}_correlation"] = threshold_correlation(sims[stat.name])
+    for stat in (s for s in stats if s.beta and beta):
+        out = out.merge(beta_fit(sims[stat.name]), join="left")
     return out

@@ -12,13 +12,13 @@
     COM_SimMap_thermaldust-ffp10-skyinbands-353_{nside:04d}_R3.00_full.fits
         TEMPERATURE Q_POLARISATION U_POLARISATION, RING
 
-Map table headers: PIXTYPE, ORDERING, INDXSCHM, NSIDE, COORDSYS='GALACTIC', POLCCONV='COSMO',
-FIRSTPIX, LASTPIX, BAD_DATA, TUNITn. The sky: Gaussian I (TT), E (EE) and B (BB) of the Planck
-2018 ΛCDM spectra (TE ignored; :func:`ensemble.generators.toy_spectrum` if the spectrum module
-is missing) times a ``fwhm_arcmin`` spin-2 Gaussian beam and the pixel window, so that the
-preparation's deconvolution is exact; white noise of ``noise_uk_arcmin``. CMB simulation k is
-one sky for every pipeline; observed sky, noises and the mask are seeded separately
-(``default_rng([seed, stream, …])``).
+Map table headers (:func:`ensemble.healpix_fits.write_healpix_table`): PIXTYPE, ORDERING,
+INDXSCHM, NSIDE, COORDSYS='GALACTIC', POLCCONV='COSMO', FIRSTPIX, LASTPIX, BAD_DATA, TUNITn; the
+component maps by :func:`ensemble.planck.write_component_map`. The sky: Gaussian I (TT), E (EE)
+and B (BB) of the Planck 2018 ΛCDM spectra (TE ignored) times a ``fwhm_arcmin`` Gaussian beam
+(spin 0 for I, spin 2 for Q, U) and the pixel window, so that the preparation's deconvolution
+is exact; white noise of ``noise_uk_arcmin``. CMB simulation k is one sky for every pipeline;
+observed sky, noises and the mask are seeded separately (``default_rng([seed, stream, …])``).
 """
 
 from __future__ import annotations
@@ -30,71 +30,18 @@ import numpy as np
 
 from . import sphere
 from .beams import gaussian_beam
-from .generators import gaussian_alm, toy_spectrum
-from .readers import CMB_PATTERN, NOISE_PATTERN, ring_to_nest
+from .generators import gaussian_alm
+from .healpix_fits import write_healpix_table
+from .masks import galactic_cut
+from .planck import (CMB_PATTERN, COMP_MAP_COLUMNS, DUST_NAME, MASK_NAME, NOISE_PATTERN, PIPELINES,
+                     component_map_name, write_component_map)
+from .spectra import planck2018_lcdm
 
-__all__ = ["COMP_MAP_COLUMNS", "write_healpix_table", "write_component_map", "sky_iqu", "white_noise",
-           "lookalike_mask", "sky_spectra", "write_lookalikes", "component_map_name", "MASK_NAME", "DUST_NAME"]
-
-COMP_MAP_COLUMNS = ("I_STOKES", "Q_STOKES", "U_STOKES", "TMASK", "PMASK",
-                    "I_STOKES_INP", "Q_STOKES_INP", "U_STOKES_INP", "TMASKINP", "PMASKINP")
-PIPELINES = ("smica", "nilc", "sevem", "commander")
-MASK_NAME = "COM_Mask_CMB-common-Mask-Pol_{nside:04d}_R3.00.fits"
-DUST_NAME = "COM_SimMap_thermaldust-ffp10-skyinbands-353_{nside:04d}_R3.00_full.fits"
-_BAD_DATA = -1.6375e30
-
-
-def component_map_name(pipeline: str, nside: int, split: str = "full", release: str = "R3.00") -> str:
-    return f"COM_CMB_IQU-{pipeline}_{nside:04d}_{release}_{split}.fits"
-
-
-def write_healpix_table(path, columns: dict, *, ordering: str = "NESTED", units="K_CMB",
-                        extname: str = "COMP-MAP", polcconv: str | None = "COSMO", header: dict | None = None,
-                        beam: tuple[np.ndarray, np.ndarray] | None = None, dtype=np.float32) -> Path:
-    """Write RING maps ``{name: (npix,)}`` as a HEALPix binary table (one pixel per row).
-
-    ordering: the ORDERING keyword; the data are reordered to NESTED when it is ``'NESTED'`` and
-    written as given otherwise. units: one TUNIT for all columns, a list, or None (no TUNIT).
-    polcconv: None omits the keyword. header: extra/overriding keywords (None values delete).
-    beam: ``(INT_BEAM, POL_BEAM)`` written as HDU 2 ``BEAMTF``.
-    """
-    from astropy.io import fits
-
-    names = list(columns)
-    data = np.stack([np.asarray(columns[n], dtype=np.float64) for n in names])
-    npix = data.shape[-1]
-    if ordering == "NESTED":
-        data = ring_to_nest(data)
-    units = [units] * len(names) if units is None or isinstance(units, str) else list(units)
-    cols = [fits.Column(name=n, format="E" if np.dtype(dtype) == np.float32 else "D", unit=unit,
-                        array=data[k].astype(dtype)) for k, (n, unit) in enumerate(zip(names, units))]
-    table = fits.BinTableHDU.from_columns(cols, name=extname)
-    keys = {"PIXTYPE": "HEALPIX", "ORDERING": ordering, "INDXSCHM": "IMPLICIT",
-            "NSIDE": sphere.npix_to_nside(npix), "COORDSYS": "GALACTIC", "POLCCONV": polcconv,
-            "FIRSTPIX": 0, "LASTPIX": npix - 1, "BAD_DATA": _BAD_DATA, **(header or {})}
-    for key, value in keys.items():
-        if value is not None:
-            table.header[key] = value
-        elif key in table.header:
-            del table.header[key]
-    hdus = [fits.PrimaryHDU(), table]
-    if beam is not None:
-        hdus.append(fits.BinTableHDU.from_columns(
-            [fits.Column(name="INT_BEAM", format="D", array=np.asarray(beam[0], dtype=np.float64)),
-             fits.Column(name="POL_BEAM", format="D", array=np.asarray(beam[1], dtype=np.float64))], name="BEAMTF"))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fits.HDUList(hdus).writeto(path, overwrite=True)
-    return path
+__all__ = ["sky_iqu", "white_noise", "lookalike_mask", "sky_spectra", "write_lookalikes"]
 
 
 def sky_spectra(lmax: int) -> dict[str, np.ndarray]:
-    """C_l in μK² for TT, EE, BB (Planck 2018 ΛCDM, else scaled toy spectra)."""
-    try:
-        from .spectra import planck2018_lcdm
-    except ImportError:
-        toy = toy_spectrum(lmax)
-        return {"TT": 1e5 * toy, "EE": 1e3 * toy, "BB": 10 * toy}
+    """C_l ``(lmax+1,)`` in μK² for TT, EE, BB (Planck 2018 ΛCDM)."""
     return {c: planck2018_lcdm(c, lmax) for c in ("TT", "EE", "BB")}
 
 
@@ -125,8 +72,6 @@ def white_noise(nside: int, rng: np.random.Generator, noise_uk_arcmin: float, nm
 def lookalike_mask(nside: int, rng: np.random.Generator, latitude_deg: float = 12.0, nholes: int = 30,
                    hole_deg: float = 2.0) -> np.ndarray:
     """A 0/1 RING mask ``(npix,)``: |b| > latitude_deg minus ``nholes`` random discs ("sources")."""
-    from .masks import galactic_cut
-
     mask = galactic_cut(nside, latitude_deg).astype(np.float64)
     base = ducc0.healpix.Healpix_Base(nside, "RING")
     z = rng.uniform(-1, 1, nholes)
@@ -136,23 +81,6 @@ def lookalike_mask(nside: int, rng: np.random.Generator, latitude_deg: float = 1
         for lo, hi in ranges:
             mask[lo:hi] = 0.0
     return mask
-
-
-def write_component_map(path, iqu: np.ndarray, *, mask: np.ndarray, fwhm_arcmin: float = 5.0,
-                        split: bool = False, **kwargs) -> Path:
-    """A COMP-MAP file from RING μK maps ``iqu (3, npix)`` (written in K_CMB) and a 0/1 ``mask``;
-    ``split``: the 3-column half-mission layout without beam HDU. ``kwargs`` go to
-    :func:`write_healpix_table` (e.g. ``ordering``, ``polcconv``, ``header``)."""
-    k = np.asarray(iqu) * 1e-6
-    if split:
-        return write_healpix_table(path, dict(zip(COMP_MAP_COLUMNS[:3], k)), **kwargs)
-    nside = sphere.npix_to_nside(k.shape[-1])
-    lbeam = min(4 * nside, 4096)
-    cols = dict(zip(COMP_MAP_COLUMNS, [*k, mask, mask, *k, mask, mask]))
-    units = ["K_CMB"] * 3 + [""] * 2 + ["K_CMB"] * 3 + [""] * 2
-    kwargs.setdefault("beam", (gaussian_beam(fwhm_arcmin, lbeam, 0), gaussian_beam(fwhm_arcmin, lbeam, 2)))
-    kwargs.setdefault("units", units)
-    return write_healpix_table(path, cols, **kwargs)
 
 
 def write_lookalikes(outdir, nside: int = 256, nsims: int = 4, seed: int = 0, *, nnoise: int | None = None,
@@ -169,7 +97,7 @@ def write_lookalikes(outdir, nside: int = 256, nsims: int = 4, seed: int = 0, *,
     written: dict[str, list[Path]] = {k: [] for k in ("maps", "cmb", "noise", "mask", "dust")}
     mask = lookalike_mask(nside, np.random.default_rng([seed, 4]))
     written["mask"].append(write_healpix_table(outdir / MASK_NAME.format(nside=nside), {"PMASK": mask},
-                                               units=None, extname="xtension", polcconv=None))
+                                               units=None, polcconv=None))
     sky = sky_iqu(nside, np.random.default_rng([seed, 0]), fwhm_arcmin=fwhm_arcmin)
     cmb = {k: sky_iqu(nside, np.random.default_rng([seed, 1, k]), fwhm_arcmin=fwhm_arcmin)
            for k in range(nsims) if k not in set(missing_cmb)}
@@ -184,13 +112,11 @@ def write_lookalikes(outdir, nside: int = 256, nsims: int = 4, seed: int = 0, *,
                                                        sky + half, mask=mask, split=True))
         for k, iqu in cmb.items():
             path = outdir / CMB_PATTERN.format(method=pipeline, k=k)
-            written["cmb"].append(write_healpix_table(path, dict(zip(COMP_MAP_COLUMNS[:3], iqu * 1e-6)),
-                                                      extname="xtension"))
+            written["cmb"].append(write_healpix_table(path, dict(zip(COMP_MAP_COLUMNS[:3], iqu * 1e-6))))
         for k in range(nnoise):
             noise = white_noise(nside, np.random.default_rng([seed, 2, p, k]), noise_uk_arcmin)
             path = outdir / NOISE_PATTERN.format(method=pipeline, k=k)
-            written["noise"].append(write_healpix_table(path, dict(zip(COMP_MAP_COLUMNS[:3], noise * 1e-6)),
-                                                        extname="xtension"))
+            written["noise"].append(write_healpix_table(path, dict(zip(COMP_MAP_COLUMNS[:3], noise * 1e-6))))
     written["dust"].append(_write_dust(outdir / DUST_NAME.format(nside=nside), nside, np.random.default_rng([seed, 5])))
     return written
 
@@ -205,4 +131,4 @@ def _write_dust(path: Path, nside: int, rng: np.random.Generator) -> Path:
     qu = sphere.synthesis(eb, nside, spin=2)
     profile = 1.0 / (np.abs(sphere.pixel_vectors(nside)[:, 2]) + 0.05)
     cols = {"TEMPERATURE": t * profile, "Q_POLARISATION": qu[0] * profile, "U_POLARISATION": qu[1] * profile}
-    return write_healpix_table(path, {k: v * 1e-6 for k, v in cols.items()}, ordering="RING", extname="xtension")
+    return write_healpix_table(path, {k: v * 1e-6 for k, v in cols.items()}, ordering="RING")

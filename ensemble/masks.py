@@ -5,10 +5,12 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass
 from functools import cached_property
+from pathlib import Path
 
 import numpy as np
 
 from . import sphere
+from .healpix_fits import read_mask
 from .validation import check_nside
 from .weights import d_weights
 
@@ -47,6 +49,37 @@ class Footprint:
     def full_sky(cls, nside: int, **kwargs) -> "Footprint":
         """The whole sphere."""
         return cls(np.ones(sphere.nside_to_npix(nside), bool), name="full-sky", **kwargs)
+
+    @classmethod
+    def from_fits(cls, path, nside: int, *, column: int = 0, threshold: float = 0.5, hdu: int | None = None,
+                  weights_method: str = "exponential") -> "Footprint":
+        """The mask in column ``column`` of a HEALPix FITS file (ordering from its header),
+        averaged to ``nside`` and kept where the mean is ≥ ``threshold``
+        (:func:`ensemble.healpix_fits.read_mask`); named after the file."""
+        mask = read_mask(path, nside_out=nside, threshold=threshold, column=column, hdu=hdu)
+        return cls(mask.mask, weights_method=weights_method, name=Path(path).name)
+
+    @classmethod
+    def from_npy(cls, path, nside: int, *, weights_method: str = "exponential") -> "Footprint":
+        """The mask in a ``.npy`` file: a RING array ``(12·nside²,)`` of booleans or 0/1
+        (True/1: the pixel is used); named after the file."""
+        path = Path(path)
+        what = f"mask file {path}: not a .npy array of booleans or 0/1"
+        try:
+            values = np.load(path, allow_pickle=False)
+        except (ValueError, OSError, EOFError) as exc:
+            if isinstance(exc, FileNotFoundError):
+                raise FileNotFoundError(f"mask file {path}: no such file") from None
+            raise ValueError(f"{what} ({type(exc).__name__}: {exc})") from None
+        if not isinstance(values, np.ndarray) or values.ndim != 1:
+            raise ValueError(f"{what} (got {type(values).__name__} of shape {getattr(values, 'shape', None)})")
+        if values.dtype != bool and not (values.dtype.kind in "iuf" and np.isin(values, (0, 1)).all()):
+            odd = values if values.dtype.kind not in "iuf" else values[~np.isin(values, (0, 1))]
+            raise ValueError(f"{what} (dtype {values.dtype}, values such as {odd[:3].tolist()})")
+        if values.size != sphere.nside_to_npix(nside):
+            raise ValueError(f"mask file {path}: {values.size} pixels, expected 12·{nside}² = "
+                             f"{sphere.nside_to_npix(nside)} (Nside {nside}, RING)")
+        return cls(values.astype(bool), weights_method=weights_method, name=path.name)
 
     @property
     def nside(self) -> int:

@@ -54,6 +54,7 @@ class PixelNoise(MapGenerator):
         self.lmax = 3 * self.nside - 1
         self.lmax_noise = min(self.lmax, 3 * self.nside_noise - 1)
         self.bl = gaussian_beam(self.fwhm_arcmin, self.lmax, spin=2)
+        self.units = "uK"
 
     def rng(self, sim: int) -> np.random.Generator:
         return np.random.default_rng([self.root_seed, int(sim), NOISE_STREAM])
@@ -74,10 +75,6 @@ class PixelNoise(MapGenerator):
             full[sphere.alm_ls(self.lmax) <= self.lmax_noise] = alm
             alm = full
         return sphere.almxfl(alm, self.bl)
-
-    def attrs(self) -> dict:
-        return {**super().attrs(), "units": "uK", "rms_uK": self.rms_uK, "fwhm_arcmin": self.fwhm_arcmin,
-                "nside_noise": self.nside_noise, "noise_stream": NOISE_STREAM}
 
 
 class WhiteNoise(PixelNoise):
@@ -139,9 +136,6 @@ class AnisotropicWhiteNoise(WhiteNoise):
     def pixel_map(self, sim: int) -> np.ndarray:
         return self.sigma * self.rng(sim).standard_normal(self.sigma.size)
 
-    def attrs(self) -> dict:
-        return {**super().attrs(), "hits_cap": self.hits_cap}
-
 
 class StripedNoise(WhiteNoise):
     """White noise (rms_uK per pixel) plus scan stripes: constant offsets along the scan
@@ -191,10 +185,6 @@ class StripedNoise(WhiteNoise):
         white = self.rms_uK * rng.standard_normal(sphere.nside_to_npix(self.nside_noise))
         return white + self.offsets(rng)[self.ring_index]
 
-    def attrs(self) -> dict:
-        return {**super().attrs(), "stripe_rms_uK": self.stripe_rms_uK, "stripe_slope": self.slope,
-                "n_rings": self.n_rings}
-
 
 class SumGenerator(MapGenerator):
     """Simulation i = signal sim i + noise_scale × noise sim i (CMB k paired with noise k).
@@ -213,8 +203,25 @@ class SumGenerator(MapGenerator):
     def alm(self, sim: int) -> np.ndarray:
         return self.signal.alm(sim) + self.noise_scale * self.noise.alm(sim)
 
-    def attrs(self) -> dict:
-        parts = {f"{name}_{k}": v for name, gen in (("signal", self.signal), ("noise", self.noise))
-                 for k, v in gen.attrs().items()}
-        return {"generator": type(self).__name__, "nside": self.nside, "lmax": self.lmax,
-                "noise_scale": self.noise_scale, **parts}
+
+def _fixed_lmax(kind: str, nside: int, lmax: int | None) -> None:
+    if lmax is not None and lmax != 3 * int(nside) - 1:
+        raise ValueError(f"generator {kind!r}: lmax is 3*nside-1 = {3 * int(nside) - 1}, got lmax {lmax}")
+
+
+def white_noise(*, nside: int, lmax: int | None = None, fwhm_arcmin: float = 60.0, pixwin: bool = False,
+                root_seed: int = 0, spectrum: str = "toy", units: str | None = None, rms_uK: float = 1.0,
+                nside_noise: int | None = None) -> WhiteNoise:
+    """The ``white-noise`` generator of the registry (lmax 3·nside − 1; spectrum, units and
+    pixwin do not apply)."""
+    _fixed_lmax("white-noise", nside, lmax)
+    return WhiteNoise(nside, rms_uK, fwhm_arcmin, root_seed, nside_noise)
+
+
+def striped_noise(*, nside: int, lmax: int | None = None, fwhm_arcmin: float = 60.0, pixwin: bool = False,
+                  root_seed: int = 0, spectrum: str = "toy", units: str | None = None, rms_uK: float = 1.0,
+                  nside_noise: int | None = None, stripe_rms_uK: float | None = None, slope: float = 1.0,
+                  n_rings: int | None = None) -> StripedNoise:
+    """The ``striped-noise`` generator of the registry (see :func:`white_noise`)."""
+    _fixed_lmax("striped-noise", nside, lmax)
+    return StripedNoise(nside, rms_uK, fwhm_arcmin, root_seed, nside_noise, stripe_rms_uK, slope, n_rings)

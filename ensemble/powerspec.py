@@ -48,6 +48,7 @@ import xarray as xr
 
 from . import sphere
 from .beams import gaussian_beam
+from .conventions import PIXEL_DIM
 from .provenance import provenance_attrs
 
 __all__ = [
@@ -267,14 +268,14 @@ class Master:
 
 
 def _scalar_maps(maps) -> xr.DataArray:
-    """Maps as a DataArray ``(..., cells)``; the ``u`` field of a ``(sim, field, cells)`` store."""
+    """Maps as a DataArray ``(..., cell_ids)``; the ``u`` field of a ``(sim, field, cell_ids)`` store."""
     if not isinstance(maps, xr.DataArray):
         arr = maps if hasattr(maps, "chunks") else np.asarray(maps)
-        maps = xr.DataArray(arr, dims=("sim", "cells")[2 - arr.ndim:])
+        maps = xr.DataArray(arr, dims=("sim", PIXEL_DIM)[2 - arr.ndim:])
     if "field" in maps.dims:
         maps = maps.isel(field=0, drop=True)
-    if maps.dims[-1] != "cells" or maps.ndim > 2:
-        raise ValueError(f"maps: expected dims (sim, cells) or (cells,), got {dict(maps.sizes)}")
+    if maps.dims[-1] != PIXEL_DIM or maps.ndim > 2:
+        raise ValueError(f"maps: expected dims (sim, cell_ids) or (cell_ids,), got {dict(maps.sizes)}")
     return maps
 
 
@@ -290,9 +291,9 @@ def _weight(mask, fwhm_deg: float | None) -> tuple[np.ndarray, dict]:
 
 def _spectra(maps: xr.DataArray, estimator: Master) -> xr.DataArray:
     if maps.chunks is not None:
-        maps = maps.chunk({"cells": -1})
+        maps = maps.chunk({PIXEL_DIM: -1})
     return xr.apply_ufunc(
-        estimator, maps, input_core_dims=[["cells"]], output_core_dims=[[estimator.dim]],
+        estimator, maps, input_core_dims=[[PIXEL_DIM]], output_core_dims=[[estimator.dim]],
         dask="parallelized", output_dtypes=[np.float64],
         dask_gufunc_kwargs={"output_sizes": {estimator.dim: estimator.nout}},
     )
@@ -303,9 +304,9 @@ def ensemble_spectra(maps, mask, *, lmax: int | None = None, bins: Bins | None =
                      fwhm_deg: float | None = 5.0, data=None, niter: int = 3) -> xr.Dataset:
     """MASTER spectra of an ensemble, lazily if ``maps`` is dask-backed.
 
-    maps: ``(sim, cells)`` (or a map store's ``(sim, field, cells)``, field ``u`` used), numpy or
+    maps: ``(sim, cell_ids)`` (or a map store's ``(sim, field, cell_ids)``, field ``u`` used), numpy or
     dask; mask: bool mask / Footprint (apodized by ``fwhm_deg``) or a float weight; data: an
-    optional observed map ``(cells,)``. Returns ``cl(sim, ell|band)``, ``cl_mean``, ``cl_std``
+    optional observed map ``(cell_ids,)``. Returns ``cl(sim, ell|band)``, ``cl_mean``, ``cl_std``
     (1σ scatter over sims, ddof = 1) and, with data, ``data_cl`` and
     ``residual = (data_cl − cl_mean)/cl_std``.
     """
@@ -313,8 +314,8 @@ def ensemble_spectra(maps, mask, *, lmax: int | None = None, bins: Bins | None =
     if "sim" not in maps.coords:
         maps = maps.assign_coords(sim=np.arange(maps.sizes["sim"]))
     weight, apod = _weight(mask, fwhm_deg)
-    if weight.size != maps.sizes["cells"]:
-        raise ValueError(f"mask has {weight.size} pixels but the maps have {maps.sizes['cells']}")
+    if weight.size != maps.sizes[PIXEL_DIM]:
+        raise ValueError(f"mask has {weight.size} pixels but the maps have {maps.sizes[PIXEL_DIM]}")
     estimator = Master(weight, lmax, bins, bl, pl, niter)
     cl = _spectra(maps, estimator)
     ds = xr.Dataset({"cl": cl.assign_attrs(long_name="MASTER spectrum (beam and pixel window removed)")})
@@ -329,10 +330,10 @@ def ensemble_spectra(maps, mask, *, lmax: int | None = None, bins: Bins | None =
 
 
 def pixel_rms(maps, mask) -> xr.DataArray:
-    """Standard deviation over the unmasked pixels (mean removed): maps ``(..., cells)`` → ``(...)``."""
+    """Standard deviation over the unmasked pixels (mean removed): maps ``(..., cell_ids)`` → ``(...)``."""
     maps = _scalar_maps(maps)
     pixels = np.flatnonzero(np.asarray(getattr(mask, "mask", mask), dtype=bool))
-    return maps.isel(cells=pixels).std("cells")
+    return maps.isel(**{PIXEL_DIM: pixels}).std(PIXEL_DIM)
 
 
 def _gamma(signal_rms: xr.DataArray, noise_rms: xr.DataArray, attrs: dict) -> xr.Dataset:
@@ -345,7 +346,7 @@ def _gamma(signal_rms: xr.DataArray, noise_rms: xr.DataArray, attrs: dict) -> xr
 
 
 def signal_to_noise(cmb, noise, mask) -> xr.Dataset:
-    """γ = rms(cmb)/rms(noise) over ``mask``: cmb and noise ``(cells,)`` or ``(sim, cells)``
+    """γ = rms(cmb)/rms(noise) over ``mask``: cmb and noise ``(cell_ids,)`` or ``(sim, cell_ids)``
     (paired by sim, or broadcast). Returns ``gamma``, ``rms_cmb``, ``rms_noise`` (per sim if
     any input has sims) and ``gamma_median`` (median over sims)."""
     return _gamma(pixel_rms(cmb, mask), pixel_rms(noise, mask), {"rms": "std over unmasked pixels, mean removed"})

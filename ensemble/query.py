@@ -1,14 +1,19 @@
 """Read result stores by label: open a part, select variables, thresholds and sims, print them.
 
-A result store ``<results>/<group>/`` holds three parts: ``sims`` (dim ``sim``),
-``observed`` (no ``sim``) and, once ``ensemble infer`` has run, ``inference`` (dim
-``result`` = value, median, low, high, p). Selections are by label:
+A result store ``<results>/<group>/`` holds three parts: ``sims`` (dim ``sim``, with the flags
+``complete``), ``observed`` (no ``sim``) and, once inferred, ``inference`` (dim ``result`` =
+value, median, low, high, p). Selections are by label, from numbers or the strings of the
+command line (``ensemble query --sim … --nu …``):
 
 - ``sim``: simulation ids, ``"3"`` (one) or ``"3:5"`` (ids 3 and 4, half-open like Python);
-- ``nu``: thresholds, ``"0"`` (the nearest centre) or ``"-1:1"`` (every centre in [−1, 1]);
-  the second threshold dim ``nu_`` of the correlation matrix is selected alike.
+  simulations not measured yet are left out, with a note;
+- ``nu``: thresholds, ``"0"`` (the nearest centre, within half a bin of the thresholds) or
+  ``"-1:1"`` (every centre in [−1, 1]); the second threshold dim ``nu_`` of the correlation
+  matrix is selected alike.
 
-The same functions serve the command line (``ensemble query``) and notebooks.
+The default variables are the statistics with a p-value tail (:mod:`ensemble.statistics`) and,
+in the inference part, their combined p-values. The same functions serve the command line and
+notebooks.
 """
 
 from __future__ import annotations
@@ -21,12 +26,10 @@ import numpy as np
 import xarray as xr
 import zarr
 
+from . import statistics
+from .conventions import jsonable
+
 PARTS = ("sims", "observed", "inference")
-DEFAULT_VARS = {
-    "inference": ("alpha", "alpha_fisher_p", "alpha_calibrated_p", "D"),
-    "sims": ("alpha", "D"),
-    "observed": ("alpha", "D"),
-}
 
 
 def groups(path) -> dict[str, list[str]]:
@@ -35,6 +38,9 @@ def groups(path) -> dict[str, list[str]]:
     if not (path / "zarr.json").exists():
         raise FileNotFoundError(f"result store {path}: not found (run `ensemble measure` first)")
     root = zarr.open_group(path, mode="r")
+    if "maps" in root.array_keys():
+        raise ValueError(f"{path} is a map store (made by `ensemble simulate`/`ingest`), not a result store "
+                         "(made by `ensemble measure`)")
     return {name: sorted(k for k in sub.group_keys() if k in PARTS) for name, sub in root.groups()}
 
 
@@ -50,7 +56,7 @@ def resolve_group(path, group: str | None) -> str:
     return group
 
 
-def open_any(path, group: str | None = None, part: str = "inference") -> xr.Dataset:
+def open_part(path, group: str | None = None, part: str = "inference") -> xr.Dataset:
     """One part of a result group as a lazy Dataset; ValueError naming what exists."""
     if part not in PARTS:
         raise ValueError(f"part {part!r}: expected one of {PARTS}")
@@ -62,64 +68,129 @@ def open_any(path, group: str | None = None, part: str = "inference") -> xr.Data
     return xr.open_zarr(path, group=f"{group}/{part}", consolidated=False)
 
 
-def parse_range(text: str | None) -> float | slice | None:
-    """``"a:b"`` → ``slice(a, b)`` (either end may be empty), ``"a"`` → ``a``, None → None."""
+def _number(piece: str, option: str, text: str, expected: str) -> float:
+    """``piece`` of the option's ``text`` as a finite number; ValueError naming both otherwise."""
+    try:
+        number = float(piece)
+    except ValueError:
+        number = math.nan
+    if not math.isfinite(number):
+        raise ValueError(f"{option} {text}: expected {expected}")
+    return number
+
+
+def parse_range(text: str | None, option: str = "--nu", expected: str = "a threshold (a number) or a range a:b"):
+    """``"a:b"`` → ``slice(a, b)`` (either end may be empty), ``"a"`` → ``a``, None → None;
+    ValueError naming ``option`` for anything but finite numbers."""
     if text is None:
         return None
     if ":" not in text:
-        return float(text)
+        return _number(text, option, text, expected)
     lo, hi = text.split(":", 1)
-    return slice(*(float(v) if v.strip() else None for v in (lo, hi)))
+    return slice(*(_number(v, option, text, expected) if v.strip() else None for v in (lo, hi)))
 
 
-def _select_nu(ds, dim: str, nu):
+def parse_sims(text: str | None):
+    """``"3"`` → 3, ``"3:5"`` → ``slice(3, 5)`` (either end may be empty), None → None;
+    ValueError naming ``--sim`` for anything but integers."""
+    expected = "a simulation id (an integer) or a range a:b"
+    parsed = parse_range(text, "--sim", expected)
+    ends = [parsed] if not isinstance(parsed, slice) else [parsed.start, parsed.stop]
+    if any(v is not None and v != int(v) for v in ends):
+        raise ValueError(f"--sim {text}: expected {expected}")
+    if isinstance(parsed, slice):
+        return slice(*(None if v is None else int(v) for v in ends))
+    return None if parsed is None else int(parsed)
+
+
+def _label(value) -> str:
+    """A selection as the command line writes it: ``"3:5"``, ``"0.5"``."""
+    if isinstance(value, slice):
+        return ":".join("" if v is None else _label(v) for v in (value.start, value.stop))
+    return str(value)
+
+
+def _half_bin(ds, dim: str) -> float:
+    nu = ds[dim].values
+    dnu = ds[dim].attrs.get("dnu", ds.attrs.get("dnu"))
+    return 0.5 * float(dnu if dnu is not None else (np.diff(nu).min() if nu.size > 1 else 0.0))
+
+
+def _select_nu(ds, dim: str, nu, text: str):
     if dim not in ds.dims or nu is None:
         return ds
+    values = ds[dim].values
+    span = f"thresholds {values.min():g}..{values.max():g}"
     if isinstance(nu, slice):
-        return ds.sel({dim: nu})
+        out = ds.sel({dim: nu})
+        if out.sizes[dim] == 0:
+            ends = ", ".join("" if v is None else f"{v:g}" for v in (nu.start, nu.stop))
+            raise ValueError(f"--nu {text}: no threshold in [{ends}] ({span})")
+        return out
+    half = _half_bin(ds, dim)
+    if not values.min() - half <= nu <= values.max() + half:
+        raise ValueError(f"--nu {text}: outside the {span} (the nearest is taken within half a bin, {half:g})")
     return ds.sel({dim: [float(nu)]}, method="nearest")
 
 
-def _select_sim(ds, sim):
-    if sim is None:
-        return ds
-    if "sim" not in ds.dims:
+def _select_sim(ds, sim, text: str):
+    """``ds`` at the measured simulations of ``sim`` (all if None), with a note in its attrs
+    when some are not measured yet."""
+    if sim is not None and "sim" not in ds.dims:
         raise ValueError(f"a sim selection needs the 'sims' part; these variables have dims {sorted(ds.dims)}")
+    if "sim" not in ds.dims:
+        return ds
     ids = ds.sim.values
+    keep = np.ones(ids.size, bool)
     if isinstance(sim, slice):
-        keep = np.ones(ids.size, bool)
         if sim.start is not None:
             keep &= ids >= sim.start
         if sim.stop is not None:
             keep &= ids < sim.stop
-    else:
-        keep = ids == int(sim)
+    elif sim is not None:
+        keep = ids == sim
     if not keep.any():
-        want = ":".join("" if v is None else f"{v:g}" for v in (sim.start, sim.stop)) if isinstance(
-            sim, slice) else f"{int(sim)}"
-        raise ValueError(f"no simulation with id {want} (have ids {ids.min()}..{ids.max()})")
-    return ds.isel(sim=np.flatnonzero(keep))
+        raise ValueError(f"no simulation with id {text} (have ids {ids.min()}..{ids.max()})")
+    pending = keep & ~np.asarray(ds.complete.values, bool) if "complete" in ds.data_vars else np.zeros_like(keep)
+    if pending[keep].all():
+        where = f" with id {text}" if text else ""
+        raise ValueError(f"no measured simulation{where} (not measured yet; rerun `ensemble measure` to complete "
+                         "the store)")
+    out = ds.isel(sim=np.flatnonzero(keep & ~pending))
+    if pending.any():
+        missing = ids[pending]
+        out.attrs["note"] = (f"{missing.size} of {int(keep.sum())} simulations are not measured yet and are left out "
+                             f"(ids {missing[:10].tolist()}{', …' if missing.size > 10 else ''})")
+    return out
+
+
+def default_vars(ds: xr.Dataset) -> list[str]:
+    """The statistics with a p-value tail held by ``ds`` and, for an inference Dataset, their
+    combined p-values."""
+    names = []
+    for stat in statistics.inferred():
+        names.append(stat.name)
+        if stat.combine and "result" in ds.dims:
+            names += [f"{stat.name}_fisher_p", f"{stat.name}_calibrated_p"]
+    return [n for n in names if n in ds.data_vars]
 
 
 def select(ds: xr.Dataset, var=None, *, sim=None, nu=None) -> xr.Dataset:
-    """Variables ``var`` (a name or a list; default by part, see :data:`DEFAULT_VARS`) of ``ds``
-    at simulation ids ``sim`` and thresholds ``nu`` (numbers, slices or the strings of
-    :func:`parse_range`); loaded into memory. ValueError listing the variables that exist."""
-    names = [var] if isinstance(var, str) else list(var or _default_vars(ds))
+    """Variables ``var`` (a name or a list; default :func:`default_vars`) of ``ds`` at
+    simulation ids ``sim`` and thresholds ``nu`` (numbers, slices or the strings of the module
+    docs); loaded into memory, without the simulations not measured yet (see the ``note`` in
+    the attrs). ValueError naming the variables, ids or thresholds that exist."""
+    names = [var] if isinstance(var, str) else list(var or default_vars(ds))
     missing = [n for n in names if n not in ds.data_vars]
     if missing:
         raise ValueError(f"no variable {', '.join(map(repr, missing))} (have: {sorted(map(str, ds.data_vars))})")
-    sim = parse_range(sim) if isinstance(sim, str) else sim
-    nu = parse_range(nu) if isinstance(nu, str) else nu
-    out = _select_sim(ds[names], sim)
+    sim_text, nu_text = (None if v is None else _label(v) for v in (sim, nu))
+    sim, nu = parse_sims(sim_text), parse_range(nu_text)
+    keep = [*names, "complete"] if "complete" in ds.data_vars and "complete" not in names else names
+    out = _select_sim(ds[keep], sim, sim_text)[names]
     for dim in ("nu", "nu_"):
-        out = _select_nu(out, dim, nu)
+        out = _select_nu(out, dim, nu, nu_text)
     return out.load()
-
-
-def _default_vars(ds: xr.Dataset) -> tuple[str, ...]:
-    part = "inference" if "result" in ds.dims else ("sims" if "sim" in ds.dims else "observed")
-    return tuple(v for v in DEFAULT_VARS[part] if v in ds.data_vars)
 
 
 def _fmt(value) -> str:
@@ -151,37 +222,27 @@ def _table_of(da: xr.DataArray) -> str:
 
 def to_table(obj: xr.DataArray | xr.Dataset) -> str:
     """Aligned text: scalars as ``name = value``, arrays as a table whose columns are the
-    labels of the shortest dim and whose rows are labelled by the other dims."""
+    labels of the shortest dim and whose rows are labelled by the other dims; a Dataset's
+    ``note`` first."""
     if isinstance(obj, xr.DataArray):
         return _table_of(obj)
+    note = [f"note: {obj.attrs['note']}"] if "note" in obj.attrs else []
     scalars = [_table_of(obj[n]) for n in obj.data_vars if obj[n].ndim == 0]
     arrays = [_table_of(obj[n]) for n in obj.data_vars if obj[n].ndim > 0]
-    return "\n\n".join([*arrays, "\n".join(scalars)] if scalars else arrays)
+    return "\n\n".join([*note, *arrays, "\n".join(scalars)] if scalars else [*note, *arrays])
 
 
-def jsonable(value):
-    """JSON-able Python values (NaN and inf as null)."""
-    if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, np.ndarray):
-        value = value.tolist()
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v) for v in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
-def _record(da: xr.DataArray) -> dict:
+def _record(da: xr.DataArray, note: str | None = None) -> dict:
+    attrs = {**da.attrs, **({"note": note} if note and "sim" in da.dims else {})}
     return {"dims": list(da.dims), "coords": {d: jsonable(da[d].values) for d in da.dims},
-            "data": jsonable(da.values), "attrs": jsonable(dict(da.attrs))}
+            "data": jsonable(da.values), "attrs": jsonable(attrs)}
 
 
 def to_json(obj: xr.DataArray | xr.Dataset, indent: int | None = 1) -> str:
     """JSON text: for a DataArray ``{"dims", "coords", "data", "attrs"}`` (data nested lists in
-    the order of dims, coords the labels of each dim); for a Dataset ``{name: that, …}``."""
+    the order of dims, coords the labels of each dim); for a Dataset ``{name: that, …}`` (a
+    Dataset's ``note`` in the attrs of its variables with a ``sim`` dim)."""
     if isinstance(obj, xr.DataArray):
         return json.dumps(_record(obj), indent=indent)
-    return json.dumps({str(n): _record(obj[n]) for n in obj.data_vars}, indent=indent)
+    note = obj.attrs.get("note")
+    return json.dumps({str(n): _record(obj[n], note) for n in obj.data_vars}, indent=indent)

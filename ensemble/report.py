@@ -1,87 +1,43 @@
-"""From a result store to the paper's numbers and figures.
+"""From an inferred result group to the paper's figures and headline numbers.
 
-:func:`infer_store` runs :func:`ensemble.inference.infer` (observed vs sims) on a result group
-opened lazily (dask, chunked along ``sim``) and writes the inference Dataset to
-``<results>/<group>/inference``; only the α, trace and D tables (``sim × nu``, small) are read,
-when the graph is computed at the write. :func:`write_report` turns that group into PNG figures
-and ``summary.json`` / ``summary.txt``; with a map store it adds the EE power spectra of the
-data and of a subset of simulations (MASTER on the mask apodized by ``apodization_deg``).
+:func:`write_report` turns ``<results>/<group>`` (its ``inference`` and ``sims`` parts) into PNG
+figures, ``summary.json`` / ``summary.txt`` (:func:`summary`) and ``tables.txt``
+(:func:`tables`); with a map store it adds the EE power spectra of the data and of a subset of
+simulations (:func:`spectra`: MASTER on the mask apodized by ``apodization_deg``). Figures and
+numbers follow the table of statistics (:data:`ensemble.statistics.STATISTICS`): every
+statistic with a p-value tail gets its figure and its rows.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import shutil
 from pathlib import Path
 
-import dask
 import numpy as np
 import xarray as xr
 
-from . import inference, query, store
-from .provenance import provenance_attrs
-
-TABLES = ("alpha", "trace", "D")
-
-
-def _results(path, group: str, part: str) -> xr.Dataset:
-    ds = query.open_any(path, group, part)
-    if part == "sims" and not bool(ds.complete.all()):
-        missing = int((~ds.complete).sum())
-        raise ValueError(f"result store {path} group {group!r}: {missing} sims are not measured; "
-                         "rerun `ensemble measure` with the same config to complete them")
-    return ds
-
-
-def inference_graph(observed: xr.Dataset, sims: xr.Dataset, **options) -> "dask.delayed.Delayed":
-    """:func:`ensemble.inference.infer` of the α, trace and D tables as a dask Delayed: nothing
-    is read or computed before ``.compute()``. options: those of ``infer``."""
-    return dask.delayed(inference.infer, pure=True)(observed[list(TABLES)], sims[list(TABLES)], **options)
-
-
-def _attrs(ds: xr.Dataset, observed: xr.Dataset, source: str, options: dict, config: dict | None) -> dict:
-    """The measurement's attrs with its provenance as ``results_*``, the observed map's
-    differing attrs as ``observed_*``, the method choices and this run's provenance."""
-    attrs = {(f"results_{k}" if k in store.PROVENANCE_KEYS else k): v for k, v in ds.attrs.items()}
-    attrs.update({f"observed_{k}": v for k, v in observed.attrs.items()
-                  if k not in (*store.PROVENANCE_KEYS, "complete") and ds.attrs.get(k) != v})
-    opts = {k: (list(v) if isinstance(v, tuple) else v) for k, v in options.items()}
-    return {**attrs, "results_store": source, **{f"infer_{k}": v for k, v in opts.items()},
-            **provenance_attrs(config)}
-
-
-def infer_store(results, group: str | None = None, *, estimator: str = "add-one", limits: str = "index",
-                nu_range: tuple[float, float] = (-2.0, 2.0), beta: bool = True,
-                config: dict | None = None) -> xr.Dataset:
-    """Infer observed vs sims of ``results``/``group`` and write ``<group>/inference`` (zarr,
-    replacing an earlier one atomically). Returns the stored Dataset (lazy)."""
-    group = query.resolve_group(results, group)
-    sims, observed = _results(results, group, "sims"), _results(results, group, "observed")
-    options = {"estimator": estimator, "limits": limits, "nu_range": tuple(nu_range), "beta": beta}
-    ds = inference_graph(observed, sims, **options).compute()
-    ds.attrs = _attrs(ds, observed, f"{results}/{group}", options, config)
-    root = Path(results) / group
-    tmp = root / f".inference-tmp-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    store.write_dataset(ds, results, group=f"{group}/{tmp.name}")
-    shutil.rmtree(root / "inference", ignore_errors=True)
-    os.rename(tmp, root / "inference")
-    return query.open_any(results, group, "inference")
+from . import inference, query, sphere, statistics, store
+from .conventions import default_lmax, jsonable
 
 
 def summary(result: xr.Dataset, spectra: xr.Dataset | None = None) -> dict:
-    """Headline numbers of an inference Dataset (and of the spectra, if given), JSON-able."""
-    d = result.D
-    out = {
-        "results_store": result.attrs.get("results_store"),
-        "alpha_fisher_p": float(result.alpha_fisher_p),
-        "alpha_calibrated_p": float(result.alpha_calibrated_p),
-        "alpha_fisher_statistic": float(result.alpha_fisher_statistic),
-        "D": float(d.sel(result="value")),
-        "D_p": float(d.sel(result="p")),
-        "D_median_sims": float(d.sel(result="median")),
-        "D_68_sims": [float(d.sel(result="low")), float(d.sel(result="high"))],
+    """Headline numbers of an inference Dataset (and of the spectra, if given), JSON-able: for
+    every statistic with a p-value tail, its combined p-values (``<name>_fisher_p``,
+    ``<name>_calibrated_p``, ``<name>_fisher_statistic``) if combined over thresholds, and for
+    a scalar one the data's value, p, the simulations' median and 68% limits (``D``, ``D_p``,
+    ``D_median_sims``, ``D_68_sims``)."""
+    out = {"results_store": result.attrs.get("results_store")}
+    for stat in (s for s in statistics.inferred() if s.name in result.data_vars):
+        name, values = stat.name, result[stat.name]
+        for key in ("fisher_p", "calibrated_p", "fisher_statistic"):
+            if f"{name}_{key}" in result:
+                out[f"{name}_{key}"] = float(result[f"{name}_{key}"])
+        if values.dims == ("result",):
+            out[name] = float(values.sel(result="value"))
+            out[f"{name}_p"] = float(values.sel(result="p"))
+            out[f"{name}_median_sims"] = float(values.sel(result="median"))
+            out[f"{name}_68_sims"] = [float(values.sel(result="low")), float(values.sel(result="high"))]
+    out.update({
         "n_sims": int(result.nsim),
         "thresholds": [float(v) for v in result.nu.values],
         "dnu": result.attrs.get("dnu"),
@@ -95,18 +51,25 @@ def summary(result: xr.Dataset, spectra: xr.Dataset | None = None) -> dict:
         "observed_generator": result.attrs.get("observed_generator"),
         "created": result.attrs.get("created"),
         "software": result.attrs.get("software"),
-    }
+    })
     if spectra is not None:
         out["spectra"] = {"n_sims": int(spectra.sizes["sim"]), "apodization_fwhm_deg": spectra.attrs.get(
             "apodization_fwhm_deg"), "fsky_w2": float(spectra.attrs["fsky_w2"]),
             "max_abs_residual": float(np.nanmax(np.abs(spectra.residual.values)))}
-    return query.jsonable(out)
+    return jsonable(out)
 
 
 def _summary_text(numbers: dict) -> str:
     rows = [(k, json.dumps(v) if isinstance(v, (list, dict)) else str(v)) for k, v in numbers.items()]
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k.ljust(width)}  {v}" for k, v in rows) + "\n"
+
+
+def tables(result: xr.Dataset) -> str:
+    """Every statistic with a p-value tail of an inference Dataset as aligned text: the data's
+    value, the simulations' median and 68% limits and the p-value, per threshold."""
+    names = [s.name for s in statistics.inferred() if s.name in result.data_vars]
+    return query.to_table(result[names]) + "\n"
 
 
 def _bands(nside: int, lmax: int):
@@ -120,21 +83,25 @@ def _bands(nside: int, lmax: int):
 
 
 def spectra(maps_path, mask, *, nsims: int = 100, apodization_deg: float = 5.0) -> xr.Dataset:
-    """MASTER EE spectra (D_l bands) of the first ``nsims`` sims and of the observed map of a
-    map store, on ``mask`` (Footprint or bool ``(npix,)``) apodized by ``apodization_deg``.
-    The beam (spin 2, the store's ``fwhm_arcmin``) is removed; the bands cover l ≤ lmax and
-    those up to 2·Nside are returned, where the estimator is unbiased (see
+    """MASTER EE spectra (D_l bands) of the first ``nsims`` complete sims and of the observed
+    map of a map store, on ``mask`` (Footprint or bool ``(npix,)``) apodized by
+    ``apodization_deg``. The beam (spin 2, the store's ``fwhm_arcmin``) is removed; the bands
+    cover l ≤ lmax and those up to 2·Nside are returned, where the estimator is unbiased (see
     :mod:`ensemble.powerspec`)."""
     from .beams import gaussian_beam
     from .powerspec import ensemble_spectra
 
-    ds = store.open_map_store(maps_path)
-    if "observed" not in ds:
+    observed = store.observed_map(maps_path)
+    if observed is None:
         raise ValueError(f"map store {maps_path}: no observed map to compare with the simulations")
-    nside, lmax = int(ds.attrs["nside"]), int(ds.attrs["lmax"])
+    ds = store.open_dataset(maps_path)
+    nside = sphere.npix_to_nside(ds.maps.shape[-1])
+    lmax = int(ds.attrs.get("lmax") or default_lmax(nside))
     bl = gaussian_beam(float(ds.attrs.get("fwhm_arcmin", 0.0)), lmax, spin=2)
-    out = ensemble_spectra(ds.maps.isel(sim=slice(0, nsims)), mask, lmax=lmax, bins=_bands(nside, lmax), bl=bl,
-                           fwhm_deg=apodization_deg, data=ds.observed)
+    sims = ds.maps.isel(sim=np.flatnonzero(ds.complete.values)[:nsims])
+    data = xr.DataArray(observed[0], dims=ds.maps.dims[1:])
+    out = ensemble_spectra(sims, mask, lmax=lmax, bins=_bands(nside, lmax), bl=bl, fwhm_deg=apodization_deg,
+                           data=data)
     out = out.isel(band=out.l_max.values <= 2 * nside).compute()
     return out.assign_attrs(units=ds.maps.attrs.get("units", ""), maps=str(maps_path))
 
@@ -146,26 +113,44 @@ def _check_mask(footprint, result: xr.Dataset) -> None:
                          f"results ({result.attrs.get('mask')}, {digest})")
 
 
+def _figures(result: xr.Dataset, sims: xr.Dataset, alpha_nu: float) -> dict:
+    """``{name: axes}``: per statistic with a p-value tail, ``<name>`` (per threshold against
+    the simulations' limits, or a scalar's histogram), ``<name>_correlation`` if combined over
+    thresholds and ``<name>_distribution`` (at ν = ``alpha_nu``) if Beta-fitted."""
+    from . import plots
+
+    figures = {}
+    for stat in (s for s in statistics.inferred() if s.name in result.data_vars):
+        name = stat.name
+        if "nu" in stat.dims:
+            figures[name] = plots.threshold_figure(result, name)
+        else:
+            figures[name] = plots.histogram_figure(result, sims, name)
+        if f"{name}_correlation" in result:
+            figures[f"{name}_correlation"] = plots.correlation_figure(result, name)
+        if stat.beta:
+            figures[f"{name}_distribution"] = plots.distribution_figure(sims, name, alpha_nu)
+    return figures
+
+
 def write_report(results, group: str | None, out, *, maps=None, footprint=None, spectra_sims: int = 100,
                  apodization_deg: float = 5.0, alpha_nu: float = 0.0) -> list[Path]:
-    """PNG figures and ``summary.json`` / ``summary.txt`` of ``results``/``group`` in ``out``.
+    """PNG figures, ``summary.json`` / ``summary.txt`` and ``tables.txt`` of
+    ``results``/``group`` in ``out``.
 
-    Needs ``<group>/inference`` (see :func:`infer_store`). maps: a map store for the power
+    Needs ``<group>/inference`` and every sim measured. maps: a map store for the power
     spectra (skipped if None); footprint: its mask (default: full sky), which must be the
-    results' mask. Returns the paths written."""
+    results' mask; alpha_nu: the threshold of the Beta-fit figure. Returns the paths written."""
     from . import plots
     from .masks import Footprint
 
     group = query.resolve_group(results, group)
-    result = query.open_any(results, group, "inference").load()
-    sims = _results(results, group, "sims")[["alpha", "D"]].load()
+    result = query.open_part(results, group, "inference").load()
+    sims = query.open_part(results, group, "sims")
+    inference.require_complete(sims)
+    sims = sims[[s.name for s in statistics.inferred() if s.name in sims.data_vars]].load()
     out = Path(out)
-    figures = {
-        "alpha": plots.alpha_figure(result),
-        "D": plots.d_figure(result, sims),
-        "alpha_distribution": plots.alpha_distribution_figure(sims, alpha_nu),
-        "correlation": plots.correlation_figure(result),
-    }
+    figures = _figures(result, sims, alpha_nu)
     spec = None
     if maps is not None:
         footprint = footprint or Footprint.full_sky(int(result.attrs["nside"]))
@@ -177,6 +162,8 @@ def write_report(results, group: str | None, out, *, maps=None, footprint=None, 
         figures["mask"] = plots.sky_figure({title: footprint.mask.astype(np.float64)}, ncol=1)
     written = [plots.save(ax, out / f"{name}.png") for name, ax in figures.items()]
     numbers = summary(result, spec)
-    (out / "summary.json").write_text(json.dumps(numbers, indent=1) + "\n")
-    (out / "summary.txt").write_text(_summary_text(numbers))
-    return [*written, out / "summary.json", out / "summary.txt"]
+    texts = {"summary.json": json.dumps(numbers, indent=1) + "\n", "summary.txt": _summary_text(numbers),
+             "tables.txt": tables(result)}
+    for name, text in texts.items():
+        (out / name).write_text(text)
+    return [*written, *(out / name for name in texts)]

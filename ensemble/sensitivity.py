@@ -22,10 +22,11 @@ import numpy as np
 import xarray as xr
 
 from . import beams, generators, inference, powerspec, sphere, statistics
+from .ensembles import Generated
 from .masks import Footprint
+from .measurement import MeasurementSpec, measured
 from .noise import WhiteNoise
-from .progress import progress_iter
-from .readers import nest_to_ring, ring_to_nest
+from .sphere import nest_to_ring, ring_to_nest
 
 
 def bandpass(lmax: int, l_low: int = 35, l_high: int = 40) -> np.ndarray:
@@ -65,10 +66,10 @@ def dust_template_maps(path, nside: int = 128, fwhm_arcmin: float = 60.0, fwhm_i
                        band: tuple[int, int] = (35, 40)) -> np.ndarray:
     """The FFP10 353 GHz dust E map ``(3, npix)`` (μK) from its Q/U file: input beam and pixel
     window removed, band-passed, ``fwhm_arcmin`` Gaussian, Nside ``nside``."""
+    from .planck import read_qu
     from .prepare import PreparationConfig, analyse_e, e_transfer, prepare_alm
-    from .readers import read_dust
 
-    maps = read_dust(path)
+    maps = read_qu(path)
     config = PreparationConfig(nside_out=nside, fwhm_out_arcmin=fwhm_arcmin)
     beam_in = beams.gaussian_beam(fwhm_in_arcmin, config.ell_max, spin=2)
     transfer = e_transfer(beam_in, maps.nside, config) * bandpass(config.ell_max, *band)
@@ -118,9 +119,11 @@ class SensitivityStudy:
         scale = self.signal[0, pix].std() / (gamma * noise[0, pix].std())
         return self.signal + scale * noise
 
-    def run(self, progress: bool = True) -> xr.Dataset:
-        """Dataset with dim ``gamma``: α and D inference, spectra of the noisy maps."""
+    def run(self, executor=None) -> xr.Dataset:
+        """Dataset with dim ``gamma``: α and D inference, spectra of the noisy maps; the SI
+        simulations are measured on ``executor`` (:class:`~ensemble.compute.Executor`)."""
         master = powerspec.Master(powerspec.apodize(self.footprint.mask, self.apodization_deg))
+        spec = MeasurementSpec(self.footprint, self.thresholds, directions_nside=None)
         noise = self.noise()
         rows, spectra = [], []
         for gamma in self.gammas:
@@ -128,13 +131,9 @@ class SensitivityStudy:
             cl = np.clip(master(noisy[0]), 0.0, None)
             spectra.append(cl)
             sim_gen = generators.GaussianSI(cl, self.nside, root_seed=self.root_seed + 1, name="noisy-map spectrum")
-            parts = []
-            for start in progress_iter(range(0, self.nsims, self.chunk), f"gamma={gamma:g}", progress):
-                ids = range(start, min(start + self.chunk, self.nsims))
-                batch = xr.DataArray(sim_gen.draw_batch(ids), dims=("sim", "field", "cells"), coords={"sim": list(ids)})
-                parts.append(statistics.measure(batch, self.footprint, self.thresholds, directions_nside=None))
-            sims = xr.concat(parts, "sim")
-            observed = statistics.measure(noisy, self.footprint, self.thresholds, directions_nside=None)
+            sims = measured(Generated(sim_gen, range(self.nsims)), spec, executor=executor, chunk_size=self.chunk,
+                            dtype=np.float64, label=f"gamma={gamma:g}")
+            observed = spec.measure(noisy)
             rows.append(inference.infer(observed, sims, beta=False).assign(D_sims=sims.D.drop_vars("sim")))
         out = xr.concat(rows, "gamma", coords="minimal", compat="override").assign_coords(gamma=list(self.gammas))
         out["cl"] = xr.DataArray(np.array(spectra), dims=("gamma", "ell"),

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .beams import gaussian_beam
-from .generators import GaussianSI
+from .generators import GaussianSI, PlantedAnisotropy, toy_spectrum
 
 UNITS = {"uK2": 1.0, "K2": 1e12}
 KINDS = ("Dl", "Cl")
@@ -136,4 +136,44 @@ def lcdm_e_generator(nside: int = 128, fwhm_arcmin: float = 60.0, root_seed: int
 
         bl = bl * pixel_window(nside, lmax)
     name = f"planck2018-lcdm-EE fwhm={fwhm_arcmin:g}' pixwin={bool(pixwin)}"
-    return GaussianSI(planck2018_lcdm("EE", lmax), nside, root_seed=root_seed, bl=bl, name=name)
+    return GaussianSI(planck2018_lcdm("EE", lmax), nside, root_seed=root_seed, bl=bl, name=name, units="uK")
+
+
+def _spectrum_and_transfer(nside: int, lmax: int | None, fwhm_arcmin: float, pixwin: bool, spectrum: str):
+    """C_l of ``spectrum`` (toy: dimensionless, planck2018: μK²), the transfer (spin-2 beam ×
+    pixel window) and the default units, for lmax (default 3·nside − 1)."""
+    lmax = 3 * int(nside) - 1 if lmax is None else int(lmax)
+    if spectrum not in ("toy", "planck2018"):
+        raise ValueError(f"spectrum {spectrum!r}: expected toy or planck2018")
+    cl, units = (toy_spectrum(lmax), "dimensionless") if spectrum == "toy" else (planck2018_lcdm("EE", lmax), "uK")
+    bl = gaussian_beam(fwhm_arcmin, lmax, spin=2)
+    if pixwin:
+        from .pixwin import pixel_window
+
+        bl = bl * pixel_window(nside, lmax)
+    return cl, bl, lmax, units
+
+
+def gaussian_si(*, nside: int, lmax: int | None = None, fwhm_arcmin: float = 0.0, pixwin: bool = False,
+                root_seed: int = 0, spectrum: str = "toy", units: str | None = None) -> GaussianSI:
+    """The ``gaussian-si`` generator of the registry: SI maps of the toy or Planck 2018 EE spectrum."""
+    cl, bl, lmax, default_units = _spectrum_and_transfer(nside, lmax, fwhm_arcmin, pixwin, spectrum)
+    return GaussianSI(cl, nside, root_seed=root_seed, bl=bl, lmax=lmax, name=spectrum, units=units or default_units)
+
+
+def planted(*, nside: int, lmax: int | None = None, fwhm_arcmin: float = 0.0, pixwin: bool = False,
+            root_seed: int = 0, spectrum: str = "toy", units: str | None = None,
+            strength: float = 1.0) -> PlantedAnisotropy:
+    """The ``planted`` generator of the registry: :func:`gaussian_si` maps with a planted
+    anisotropy of ``strength`` (same C_l)."""
+    cl, bl, lmax, default_units = _spectrum_and_transfer(nside, lmax, fwhm_arcmin, pixwin, spectrum)
+    return PlantedAnisotropy(cl, nside, strength, root_seed=root_seed, bl=bl, lmax=lmax, name=spectrum,
+                             units=units or default_units)
+
+
+def lcdm(*, nside: int, lmax: int | None = None, fwhm_arcmin: float = 60.0, pixwin: bool = False,
+         root_seed: int = 0, spectrum: str = "planck2018", units: str | None = None) -> GaussianSI:
+    """The ``lcdm`` generator of the registry: :func:`lcdm_e_generator` (lmax 3·nside − 1)."""
+    if lmax is not None and lmax != 3 * int(nside) - 1:
+        raise ValueError(f"generator 'lcdm': lmax is 3*nside-1 = {3 * int(nside) - 1}, got lmax {lmax}")
+    return lcdm_e_generator(nside, fwhm_arcmin, root_seed, pixwin)

@@ -1,4 +1,5 @@
-"""HEALPix geometry and spherical-harmonic transforms (ducc0), RING ordering throughout.
+"""HEALPix geometry and spherical-harmonic transforms (ducc0), RING ordering throughout
+(:func:`nest_to_ring` and :func:`ring_to_nest` convert from and to NESTED).
 
 Conventions: θ is colatitude, φ longitude; alms are healpy-ordered (m-major, ``m ≤ l``),
 complex128, ``lmax == mmax``. Derivatives follow ``healpy.alm2map_der1``:
@@ -25,6 +26,9 @@ __all__ = [
     "rotate_alm",
     "pixel_vectors",
     "local_frames",
+    "nest_to_ring",
+    "ring_to_nest",
+    "downgrade_mask",
 ]
 
 
@@ -202,3 +206,42 @@ def local_frames(nside: int) -> tuple[np.ndarray, np.ndarray]:
     e_theta = np.stack([ct * cp, ct * sp, -st], axis=-1)
     e_phi = np.stack([-sp, cp, np.zeros_like(phi)], axis=-1)
     return e_theta, e_phi
+
+
+def _reorder(maps: np.ndarray, scheme: str, convert: str, out: np.ndarray | None = None,
+             scale: float = 1.0) -> np.ndarray:
+    """Reorder ``(..., npix)`` maps (times ``scale``) into ``out``, converting pixel indices in
+    blocks of 2^20 (bounded memory); ``convert`` is ducc0's ``nest2ring`` or ``ring2nest``."""
+    maps = np.asarray(maps)
+    npix = maps.shape[-1]
+    base = ducc0.healpix.Healpix_Base(npix_to_nside(npix), scheme)
+    out = np.empty_like(maps) if out is None else out
+    step = 1 << 20
+    for lo in range(0, npix, step):
+        hi = min(lo + step, npix)
+        block = maps[..., lo:hi] if scale == 1.0 else maps[..., lo:hi] * np.float64(scale)
+        out[..., getattr(base, convert)(np.arange(lo, hi, dtype=np.int64))] = block
+    return out
+
+
+def nest_to_ring(maps: np.ndarray, out: np.ndarray | None = None, scale: float = 1.0) -> np.ndarray:
+    """NESTED → RING reordering of ``(..., npix)`` maps, times ``scale``, into ``out`` (default:
+    a new array of the input's dtype)."""
+    return _reorder(maps, "NEST", "nest2ring", out, scale)
+
+
+def ring_to_nest(maps: np.ndarray) -> np.ndarray:
+    """RING → NESTED reordering of ``(..., npix)`` maps (a new array)."""
+    return _reorder(maps, "RING", "ring2nest")
+
+
+def downgrade_mask(values: np.ndarray, nside_out: int, ordering: str = "RING") -> np.ndarray:
+    """Average a mask ``(npix_in,)`` (in ``ordering``, ``"RING"`` or ``"NESTED"``) over the
+    children of each Nside_out pixel; returns RING float64 ``(npix_out,)`` (``healpy.ud_grade``
+    with ``order_in`` = ordering)."""
+    values = np.asarray(values, dtype=np.float64)
+    nside_in = npix_to_nside(values.size)
+    if nside_out > nside_in or nside_in % nside_out:
+        raise ValueError(f"cannot downgrade a mask of Nside {nside_in} to {nside_out}")
+    nest = values if ordering == "NESTED" else ring_to_nest(values)
+    return nest_to_ring(nest.reshape(nside_to_npix(nside_out), -1).mean(axis=1))

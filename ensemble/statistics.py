@@ -1,24 +1,177 @@
-"""Labelled α and D measurements: the xarray layer over :mod:`ensemble.kernels`.
+"""Labelled measurements: the table of statistics and the xarray layer over :mod:`ensemble.kernels`.
 
-Input maps are a DataArray (or array) with dims ``(sim, field, cells)`` or ``(field, cells)``,
-``field = [u, u_theta, u_phi]`` (field, ∂u/∂θ, (1/sinθ)∂u/∂φ), RING pixels. The same call
-works on numpy- and dask-backed maps (chunked along ``sim``, whole maps per chunk) and gives
-identical numbers.
+Input maps are a DataArray with dims ``(sim, field, cell_ids)`` or ``(field, cell_ids)``
+(or an array of those shapes), ``field = [u, u_theta, u_phi]`` (field, ∂u/∂θ,
+(1/sinθ)∂u/∂φ), RING pixels. The same call works on numpy- and dask-backed maps (chunked along
+``sim``, whole maps per chunk) and gives identical numbers.
+
+Every measured variable is an entry of :data:`STATISTICS` (a :class:`Statistic`): one fused
+kernel pass per block of maps, then each entry derives its variable, in table order, from the
+kernel outputs and the entries before it. Inference, queries, figures and reports read the same
+table, so a new statistic is a derivation (or a kernel) plus :func:`register`.
+
+Each block is checked after the kernel; a ValueError names the map (its ``sim`` id, or "the
+observed map") and what is wrong: invalid pixels, a constant map, an empty threshold bin, a
+tensor W1 or M that is not positive definite, and, as the cause of the last three, a value
+that is absurd for the map.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import partial
+from typing import Callable, Mapping
 
 import numpy as np
 import xarray as xr
 
 from . import kernels, sphere
+from .conventions import FIELDS, PIXEL_DIM, cell_attrs
 from .masks import Footprint
 from .provenance import provenance_attrs
 from .validation import check_finite
 
-FIELDS = ("u", "u_theta", "u_phi")
+KERNEL_INPUTS = ("w1", "counts", "dtensor", "moments", "nu", "dnu", "pixel_area", "directions")
+"""What a derivation reads besides the statistics before it, per block of ``nsim`` maps:
+``w1 (nsim, nnu, 3)`` the W1 components [a, b, c] of :mod:`ensemble.kernels`, ``counts
+(nsim, nnu)`` unmasked pixels per threshold bin, ``dtensor (nsim, 6)`` the D tensor,
+``moments (nsim, 2)`` the field's mean and std over the mask, ``nu (nnu,)`` the bin centres,
+``dnu`` their width, ``pixel_area`` (sr) and, when measured with directions, ``directions
+(ndir, 3)`` unit vectors."""
+
+SIZES = {"component": 3, "i": 3, "j": 3, "xyz": 3}
+"""Sizes of the fixed dims (``nu`` and ``direction`` follow the thresholds and directions)."""
+
+SINGULAR = 1e-12
+"""A tensor whose smallest to largest eigenvalue ratio is at most this is not positive definite."""
+
+ABSURD = 1e3
+"""A value farther than this many robust standard deviations (1.4826 × MAD) from the field's
+median over the mask is absurd for the map."""
+
+
+@dataclass(frozen=True)
+class Statistic:
+    """One measured variable.
+
+    name: the variable; dims: its dims besides ``sim``; derive: ``derive(values) -> array
+    (nsim, *dims)`` from ``values``, the :data:`KERNEL_INPUTS` and the statistics before it
+    (numpy arrays with a leading sim axis); tail: the p-value tail of the inference (``"lower"``:
+    a simulation below the data, ``"upper"``: above) or None (not inferred); fields: the map
+    fields it reads; label: its axis label in figures (TeX); combine: also combine its
+    per-threshold p-values (Fisher, calibrated) and correlate its thresholds; beta: also fit a
+    Beta distribution per threshold (values in (0, 1]; one entry at most); requires: optional
+    inputs it needs (``"directions"``), without which it is not measured; sizes: sizes of dims
+    of its own.
+    """
+
+    name: str
+    dims: tuple[str, ...]
+    derive: Callable[[dict], np.ndarray]
+    tail: str | None = None
+    fields: tuple[str, ...] = FIELDS
+    long_name: str = ""
+    attrs: Mapping[str, str] = field(default_factory=dict)
+    label: str = ""
+    dtype: type = np.float64
+    combine: bool = False
+    beta: bool = False
+    requires: tuple[str, ...] = ()
+    sizes: Mapping[str, int] = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.name in KERNEL_INPUTS:
+            raise ValueError(f"statistic {self.name!r}: the name of a kernel input {KERNEL_INPUTS}")
+        if self.tail not in (None, "lower", "upper"):
+            raise ValueError(f"statistic {self.name!r}: tail {self.tail!r}, expected 'lower', 'upper' or None")
+        if not set(self.fields) <= set(FIELDS):
+            raise ValueError(f"statistic {self.name!r}: fields {self.fields}, expected some of {FIELDS}")
+        unsized = [d for d in self.dims if d not in (*SIZES, "nu", "direction", *self.sizes)]
+        if unsized:
+            raise ValueError(f"statistic {self.name!r}: dims {unsized} need their sizes")
+        if (self.combine or self.beta) and "nu" not in self.dims:
+            raise ValueError(f"statistic {self.name!r}: combining or fitting thresholds needs the dim 'nu'")
+        if (self.combine or self.beta) and self.tail is None:
+            raise ValueError(f"statistic {self.name!r}: combining or fitting needs a p-value tail")
+
+
+STATISTICS: dict[str, Statistic] = {}
+"""The measured statistics by name, in the order they are derived and stored."""
+
+
+def register(stat: Statistic) -> Statistic:
+    """Add ``stat`` to the end of :data:`STATISTICS`; ValueError if its name is taken or a
+    second entry asks for a Beta fit."""
+    if stat.name in STATISTICS:
+        raise ValueError(f"statistic {stat.name!r} is already registered")
+    if stat.beta and any(s.beta for s in STATISTICS.values()):
+        raise ValueError(f"statistic {stat.name!r}: only one statistic has a Beta fit")
+    STATISTICS[stat.name] = stat
+    return stat
+
+
+def inferred() -> list[Statistic]:
+    """The statistics with a p-value tail, in table order."""
+    return [s for s in STATISTICS.values() if s.tail is not None]
+
+
+def _alpha(v):
+    return kernels.alpha_from_tensor(v["w1"])
+
+
+def _tensor(v):
+    return v["w1"]
+
+
+def _trace(v):
+    return v["w1"][..., 0] + v["w1"][..., 1]
+
+
+def _bin_pixels(v):
+    return v["counts"]
+
+
+def _d_matrix(v):
+    return kernels.d_matrix(v["dtensor"])
+
+
+def _d(v):
+    return kernels.d_statistic(_d_matrix(v))[0]
+
+
+def _axis(v):
+    return kernels.d_statistic(v["M"])[1]
+
+
+def _f(v):
+    return kernels.directional_function(v["M"], v["directions"])
+
+
+def _field_mean(v):
+    return v["moments"][:, 0]
+
+
+def _field_std(v):
+    return v["moments"][:, 1]
+
+
+for _stat in (
+    Statistic("alpha", ("nu",), _alpha, tail="lower", combine=True, beta=True, label=r"$\alpha$",
+              long_name="alpha = Lambda1/Lambda2 of the contour Minkowski tensor W1"),
+    Statistic("tensor", ("nu", "component"), _tensor, label="W1",
+              long_name="W1 components [a, b, c] = [sum W u_phi^2, sum W u_theta^2, sum W u_theta u_phi]",
+              attrs={"description": "W1 = [[a, -c], [-c, b]] in the (e_theta, e_phi) basis", "units": "sr^(1/2)"}),
+    Statistic("trace", ("nu",), _trace, tail="lower", label=r"tr $W_1$", long_name="tr W1 (contour length functional)"),
+    Statistic("bin_pixels", ("nu",), _bin_pixels, dtype=np.int64, label="pixels",
+              long_name="unmasked pixels in each threshold bin"),
+    Statistic("D", (), _d, tail="upper", label=r"$\mathcal{D}$", long_name="D = lambda_max / lambda_min of M"),
+    Statistic("M", ("i", "j"), _d_matrix, label="M", long_name="D tensor M = sum w g g^T (rescaled field)"),
+    Statistic("axis", ("xyz",), _axis, label="axis", long_name="preferred axis: eigenvector of lambda_max (headless)"),
+    Statistic("f", ("direction",), _f, requires=("directions",), label=r"$f(n)$", long_name="f(n) = n^T M n"),
+    Statistic("field_mean", (), _field_mean, fields=("u",), label="mean", long_name="mean over the mask"),
+    Statistic("field_std", (), _field_std, fields=("u",), label="std", long_name="std over the mask"),
+):
+    register(_stat)
 
 
 @dataclass(frozen=True)
@@ -58,29 +211,35 @@ def direction_grid(nside: int = 8) -> xr.Dataset:
     lon = np.degrees(np.arctan2(vec[:, 1], vec[:, 0])) % 360.0
     return xr.Dataset(
         {"vector": (("direction", "xyz"), vec)},
-        coords={"direction": np.arange(len(vec)), "lon": ("direction", lon), "lat": ("direction", lat),
-                "xyz": ["x", "y", "z"]},
-        attrs={"grid_name": "healpix", "level": int(np.log2(nside)), "indexing_scheme": "ring"},
+        coords={"direction": ("direction", np.arange(len(vec)), cell_attrs(nside)), "lon": ("direction", lon),
+                "lat": ("direction", lat), "xyz": ["x", "y", "z"]},
     )
 
 
 def as_maps(maps) -> xr.DataArray:
-    """Normalise maps to a DataArray ``(sim, field, cells)``."""
+    """Maps as a DataArray ``(sim, field, cell_ids)`` with field labels :data:`FIELDS` (a
+    ``field`` coordinate in another order is reordered by label) and ``sim`` ids (positions
+    where the input has no ``sim`` coordinate)."""
+    expected = f"(sim, field={len(FIELDS)}, {PIXEL_DIM}) or (field={len(FIELDS)}, {PIXEL_DIM})"
     if not isinstance(maps, xr.DataArray):
         arr = maps if hasattr(maps, "dask") or hasattr(maps, "chunks") else np.asarray(maps)
-        dims = ("sim", "field", "cells")[3 - arr.ndim:]
-        maps = xr.DataArray(arr, dims=dims)
+        if arr.ndim not in (2, 3):
+            raise ValueError(f"maps: expected an array {expected}, got shape {arr.shape}")
+        maps = xr.DataArray(arr, dims=("sim", "field", PIXEL_DIM)[3 - arr.ndim:])
     if maps.ndim == 2:
         maps = maps.expand_dims("sim")
-    if maps.dims != ("sim", "field", "cells") or maps.sizes["field"] != 3:
-        raise ValueError(
-            f"maps: expected dims (sim, field=3, cells) or (field=3, cells), got {dict(maps.sizes)}"
-        )
+    if set(maps.dims) != {"sim", "field", PIXEL_DIM} or maps.sizes["field"] != len(FIELDS):
+        raise ValueError(f"maps: expected dims {expected}, got {dict(maps.sizes)}")
+    maps = maps.transpose("sim", "field", PIXEL_DIM)
+    if "field" in maps.coords and list(maps.field.values) != list(FIELDS):
+        missing = [f for f in FIELDS if f not in maps.field.values]
+        if missing:
+            users = [s.name for s in STATISTICS.values() if set(missing) & set(s.fields)]
+            raise ValueError(f"maps: no field {missing} (fields {maps.field.values.tolist()}); needed by {users}")
+        maps = maps.sel(field=list(FIELDS))
     if "sim" not in maps.coords:
         maps = maps.assign_coords(sim=np.arange(maps.sizes["sim"]))
-    if "field" not in maps.coords:
-        maps = maps.assign_coords(field=list(FIELDS))
-    return maps
+    return maps.assign_coords(field=list(FIELDS))
 
 
 def kernel_arguments(footprint: Footprint, thresholds: Thresholds) -> tuple:
@@ -88,28 +247,87 @@ def kernel_arguments(footprint: Footprint, thresholds: Thresholds) -> tuple:
     return *footprint.runs, footprint.weights, thresholds.values, thresholds.dnu, footprint.pixel_area
 
 
-def _block_tensors(block, sims, *, footprint: Footprint, thresholds: Thresholds):
-    """Kernel over a block ``(nsim, 3, npix)``; raises on invalid pixels or empty bins."""
-    nu = thresholds.values
-    tensor, counts, dtensor, moments = kernels.fused_batch_tensors(
-        np.ascontiguousarray(block), *kernel_arguments(footprint, thresholds)
-    )
+def _absurd(values: np.ndarray, pixels: np.ndarray) -> str | None:
+    """The most extreme value of the fields ``(3, n)`` at ``pixels`` as ``"absurd value …"``
+    if it lies beyond :data:`ABSURD` robust standard deviations from its field's median, else
+    None."""
+    worst = (ABSURD, None)
+    for name, x in zip(FIELDS, np.asarray(values, dtype=np.float64)):
+        dev = np.abs(x - np.median(x))
+        scale = 1.4826 * np.median(dev) or x.std()
+        k = int(np.argmax(dev))
+        if scale > 0 and dev[k] > worst[0] * scale:
+            worst = (dev[k] / scale, f"absurd value {name} = {x[k]:.3g} at pixel {int(pixels[k])} "
+                                     f"({dev[k] / scale:.2g} × the field's robust std over the mask)")
+    return worst[1]
+
+
+def _name(sims, k: int, single: bool, what: str | None) -> str:
+    """How errors name map ``k`` of a block of maps with ids ``sims``."""
+    if single:
+        return what or "the observed map"
+    return f"{what}, sim {sims[k]}" if what else f"sim {sims[k]}"
+
+
+def _check(block, sims, single: bool, what: str | None, outputs: tuple, footprint: Footprint,
+           thresholds: Thresholds) -> None:
+    """ValueError naming the first map of a block whose kernel ``outputs`` are not valid."""
+    tensor, counts, dtensor, moments = outputs
+    sims = np.asarray(sims).tolist()
     bad = moments[:, 2] > 0
     if bad.any():
-        check_finite(block[bad][:, :, footprint.pixels], "maps (unmasked pixels)",
-                     axes={"sim": np.asarray(sims)[bad], "field": FIELDS, "pixel": footprint.pixels})
-    flat = moments[:, 1] == 0
-    if flat.any():
-        raise ValueError(f"maps: sim {np.asarray(sims)[flat][:10].tolist()} is constant over the mask")
+        values, axes = block[bad][:, :, footprint.pixels], {"field": FIELDS, "pixel": footprint.pixels}
+        if single:
+            check_finite(values[0], f"{_name(sims, 0, single, what)} (unmasked pixels)", axes=axes)
+        check_finite(values, f"{what or 'maps'} (unmasked pixels)",
+                     axes={"sim": np.asarray(sims)[bad], **axes})
+    flat = np.flatnonzero(moments[:, 1] == 0)
+    if flat.size:
+        raise ValueError(f"{_name(sims, flat[0], single, what)} is constant over the mask"
+                         + _also([_name(sims, k, single, what) for k in flat[1:11]]))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        alpha = kernels.alpha_from_tensor(tensor)
+    evals = np.linalg.eigvalsh(kernels.d_matrix(dtensor))
+    bad_m = ~(evals[:, 0] > SINGULAR * evals[:, 2])
+    bad_w1 = (counts > 0) & ~((alpha > SINGULAR) & (alpha <= 1.0))
     empty = counts == 0
-    if empty.any():
-        s, i = np.argwhere(empty)[0]
-        raise ValueError(
-            f"thresholds: no unmasked pixel of sim {int(sims[s])} falls in the bin ν = {nu[i]:g} ± "
-            f"{thresholds.dnu / 2:g} ({int(empty.sum())} empty bins in this block); thresholds are "
-            "outside the field's range (in units of its std) or the mask is too small"
-        )
-    return tensor, counts, dtensor, moments[:, :2]
+    failed = bad_m | bad_w1.any(axis=1) | empty.any(axis=1)
+    if not failed.any():
+        return
+    s = int(np.argmax(failed))
+    nu = thresholds.values
+    if bad_m[s]:
+        problem = f"the D tensor M is not positive definite (eigenvalues {np.array2string(evals[s], precision=3)})"
+        hint = "the map's gradients are degenerate"
+    elif bad_w1[s].any():
+        i = int(np.argmax(bad_w1[s]))
+        problem = (f"the contour Minkowski tensor W1 is not positive definite at ν = {nu[i]:g} "
+                   f"(alpha = {alpha[s, i]:.3g}, {int(counts[s, i])} pixels in the bin)")
+        hint = "too few pixels in the bin, or degenerate gradients"
+    else:
+        i = int(np.argmax(empty[s]))
+        problem = (f"no unmasked pixel falls in the threshold bin ν = {nu[i]:g} ± {thresholds.dnu / 2:g} "
+                   f"({int(empty[s].sum())} of {nu.size} bins empty)")
+        hint = "thresholds are outside the field's range (in units of its std) or the mask is too small"
+    cause = _absurd(block[s][:, footprint.pixels], footprint.pixels)
+    raise ValueError(f"{_name(sims, s, single, what)}: {problem}; {cause or hint}"
+                     + _also([_name(sims, k, single, what) for k in np.flatnonzero(failed)[1:11]]))
+
+
+def _also(names: list[str]) -> str:
+    return f" (also {', '.join(names)})" if names else ""
+
+
+def _measure_block(block, sims, *, footprint: Footprint, thresholds: Thresholds, context: dict,
+                   stats: tuple[Statistic, ...], what: str | None, single: bool) -> tuple:
+    """The kernel over a block ``(nsim, 3, npix)``, checked, and every statistic of ``stats``."""
+    outputs = kernels.fused_batch_tensors(np.ascontiguousarray(block), *kernel_arguments(footprint, thresholds))
+    _check(block, sims, single, what, outputs, footprint, thresholds)
+    tensor, counts, dtensor, moments = outputs
+    values = {"w1": tensor, "counts": counts, "dtensor": dtensor, "moments": moments[:, :2], **context}
+    for stat in stats:
+        values[stat.name] = np.asarray(stat.derive(values), dtype=stat.dtype)
+    return tuple(values[stat.name] for stat in stats)
 
 
 def measure(
@@ -118,82 +336,59 @@ def measure(
     thresholds: Thresholds,
     *,
     directions_nside: int | None = 8,
+    what: str | None = None,
 ) -> xr.Dataset:
-    """α and D of every map.
+    """Every statistic of :data:`STATISTICS` of every map.
 
     maps: see module docstring; footprint: the mask (same Nside); thresholds: ν bins;
-    directions_nside: HEALPix grid for f(n) (None: no ``f``). Returns a Dataset with
-    ``alpha(sim, nu)``, ``tensor(sim, nu, component)``, ``trace(sim, nu)``, ``bin_pixels``,
-    ``D(sim)``, ``M(sim, i, j)``, ``axis(sim, xyz)``, ``f(sim, direction)``, ``field_mean``,
-    ``field_std``; without a ``sim`` dim if the input had none.
+    directions_nside: HEALPix grid for f(n) (None: no ``f``); what: how errors name the maps
+    (default: "the observed map" for one map; "sim <id>" for the maps of a batch, prefixed by
+    ``what`` if given). Returns a Dataset with ``alpha(sim, nu)``, ``tensor(sim, nu,
+    component)``, ``trace(sim, nu)``, ``bin_pixels``, ``D(sim)``, ``M(sim, i, j)``,
+    ``axis(sim, xyz)``, ``f(sim, direction)``, ``field_mean``, ``field_std`` and any registered
+    statistic; without a ``sim`` dim if the input had none.
     """
-    single = not (isinstance(maps, xr.DataArray) and "sim" in maps.dims) and np.ndim(maps) == 2
+    single = np.ndim(maps) == 2
     maps = as_maps(maps)
-    if maps.sizes["cells"] != footprint.mask.size:
+    if maps.sizes[PIXEL_DIM] != footprint.mask.size:
         raise ValueError(
             f"mask {footprint.name!r} has Nside {footprint.nside} ({footprint.mask.size} pixels) but the "
-            f"maps have {maps.sizes['cells']} pixels"
+            f"maps have {maps.sizes[PIXEL_DIM]} pixels"
         )
-    nnu = len(thresholds.nu)
+    context = {"nu": thresholds.values, "dnu": thresholds.dnu, "pixel_area": footprint.pixel_area}
+    coords = {"nu": ("nu", thresholds.values, {"dnu": thresholds.dnu, "units": "std of the field"}),
+              "component": list(kernels.TENSOR_COMPONENTS), "xyz": ["x", "y", "z"], "i": ["x", "y", "z"],
+              "j": ["x", "y", "z"]}
+    sizes = {**SIZES, "nu": len(thresholds.nu)}
+    if directions_nside is not None:
+        grid = direction_grid(directions_nside)
+        context["directions"] = grid.vector.values
+        sizes["direction"] = grid.sizes["direction"]
+    stats = tuple(s for s in STATISTICS.values() if set(s.requires) <= set(context))
     if maps.chunks is not None:
-        maps = maps.chunk({"field": -1, "cells": -1})
-    tensor, counts, dtensor, moments = xr.apply_ufunc(
-        _block_tensors,
+        maps = maps.chunk({"field": -1, PIXEL_DIM: -1})
+    outputs = xr.apply_ufunc(
+        partial(_measure_block, footprint=footprint, thresholds=thresholds, context=context, stats=stats,
+                what=what, single=single),
         maps,
         maps.sim,
-        input_core_dims=[["field", "cells"], []],
-        output_core_dims=[["nu", "component"], ["nu"], ["dcomp"], ["moment"]],
-        kwargs={"footprint": footprint, "thresholds": thresholds},
+        input_core_dims=[["field", PIXEL_DIM], []],
+        output_core_dims=[list(s.dims) for s in stats],
         dask="parallelized",
-        output_dtypes=[np.float64, np.int64, np.float64, np.float64],
-        dask_gufunc_kwargs={"output_sizes": {"nu": nnu, "component": 3, "dcomp": 6, "moment": 2}},
+        output_dtypes=[s.dtype for s in stats],
+        dask_gufunc_kwargs={"output_sizes": {d: {**sizes, **s.sizes}[d] for s in stats for d in s.dims}},
     )
-    ds = _derived(tensor, counts, dtensor, moments, directions_nside)
-    ds = ds.assign_coords(
-        nu=("nu", thresholds.values, {"dnu": thresholds.dnu, "units": "std of the field"}),
-        component=list(kernels.TENSOR_COMPONENTS),
-    )
+    outputs = outputs if isinstance(outputs, tuple) else (outputs,)
+    ds = xr.Dataset({s.name: out.assign_attrs(long_name=s.long_name, **s.attrs) for s, out in zip(stats, outputs)})
+    ds = ds.assign_coords({k: v for k, v in coords.items() if k in ds.dims})
+    if "direction" in ds.dims:
+        ds = ds.assign_coords({k: grid[k] for k in ("direction", "lon", "lat")})
     ds.attrs = {
         **maps.attrs,
         **footprint.attrs(),
         "nside": footprint.nside,
         "dnu": thresholds.dnu,
-        "n_thresholds": nnu,
+        "n_thresholds": len(thresholds.nu),
         **provenance_attrs(),
     }
     return ds.isel(sim=0, drop=True) if single else ds
-
-
-def _derived(tensor, counts, dtensor, moments, directions_nside) -> xr.Dataset:
-    def ufunc(func, arg, core_in, core_out, sizes=None, dtypes=(np.float64,)):
-        return xr.apply_ufunc(
-            func, arg, input_core_dims=[core_in], output_core_dims=core_out, dask="parallelized",
-            output_dtypes=list(dtypes), dask_gufunc_kwargs={"output_sizes": sizes or {}},
-        )
-
-    alpha = ufunc(kernels.alpha_from_tensor, tensor, ["component"], [[]])
-    matrix = ufunc(kernels.d_matrix, dtensor, ["dcomp"], [["i", "j"]], {"i": 3, "j": 3})
-    d_value, axis = ufunc(kernels.d_statistic, matrix, ["i", "j"], [[], ["xyz"]], {"xyz": 3}, (np.float64,) * 2)
-    data = {
-        "alpha": alpha.assign_attrs(long_name="alpha = Lambda1/Lambda2 of the contour Minkowski tensor W1"),
-        "tensor": tensor.assign_attrs(
-            long_name="W1 components [a, b, c] = [sum W u_phi^2, sum W u_theta^2, sum W u_theta u_phi]",
-            description="W1 = [[a, -c], [-c, b]] in the (e_theta, e_phi) basis", units="sr^(1/2)"),
-        "trace": (tensor.isel(component=0) + tensor.isel(component=1)).assign_attrs(long_name="tr W1 (contour length functional)"),
-        "bin_pixels": counts.assign_attrs(long_name="unmasked pixels in each threshold bin"),
-        "D": d_value.assign_attrs(long_name="D = lambda_max / lambda_min of M"),
-        "M": matrix.assign_attrs(long_name="D tensor M = sum w g g^T (rescaled field)"),
-        "axis": axis.assign_attrs(long_name="preferred axis: eigenvector of lambda_max (headless)"),
-        "field_mean": moments.isel(moment=0, drop=True).assign_attrs(long_name="mean over the mask"),
-        "field_std": moments.isel(moment=1, drop=True).assign_attrs(long_name="std over the mask"),
-    }
-    coords = {"xyz": ["x", "y", "z"], "i": ["x", "y", "z"], "j": ["x", "y", "z"]}
-    if directions_nside is not None:
-        grid = direction_grid(directions_nside)
-        data["f"] = xr.apply_ufunc(
-            kernels.directional_function, matrix, kwargs={"directions": grid.vector.values},
-            input_core_dims=[["i", "j"]], output_core_dims=[["direction"]], dask="parallelized",
-            output_dtypes=[np.float64], dask_gufunc_kwargs={"output_sizes": {"direction": grid.sizes["direction"]}},
-        ).assign_attrs(long_name="f(n) = n^T M n", directions_nside=directions_nside)
-        coords.update({k: grid[k] for k in ("direction", "lon", "lat")})
-    return xr.Dataset(data, coords=coords)

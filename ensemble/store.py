@@ -1,55 +1,130 @@
-"""Zarr (v3) stores for map ensembles and their measurements: create, append, resume.
+"""Zarr (v3) stores: one protocol for every step that writes simulations.
 
-Map store (one group)::
+A *table* is a zarr group of variables with a leading ``sim`` dim chunked by sim, the ids
+``sim``, a flag ``complete (sim)`` and variables without ``sim`` (coordinates). Map stores are
+a table at the store's root (``maps (sim, field, cell_ids)`` float32 and ``observed (field,
+cell_ids)``); result stores hold one group per measurement setup, with the table
+``<group>/sims`` and the Datasets ``<group>/observed`` and ``<group>/inference``. Every step
+writes through the same five rules:
 
-    maps      (sim, field, cells) float32   chunks (chunk_size, 3, npix), uncompressed
-    complete  (sim) bool                    same sim chunks; set True AFTER the chunk's maps
-    observed  (field, cells) float32        optional; attrs: its generator and sim id
-    sim       (sim) int64                   simulation ids (the generator's index; any unique ids)
-    field     (field) str                   u, u_theta, u_phi
-    cells     (cells) int64                 RING pixel ids; attrs grid_name, level, indexing_scheme
-    attrs: units, nside, lmax, fwhm_arcmin, chunk_size, generator attrs, provenance
-
-Result store: one group per measurement setup (thresholds, mask, directions), holding
-``<group>/sims`` (the :func:`ensemble.statistics.measure` variables with a ``sim`` dim, plus
-``complete``) and ``<group>/observed`` (the same without ``sim``).
-
-Work is split into whole sim chunks: a chunk not marked complete is rewritten whole, so an
-interrupted build rerun with the same command completes without recomputing finished chunks,
-and parallel tasks never write the same chunk. Stores filled one simulation at a time by a
-single writer (:func:`open_sim_writer`, :func:`append_sim`; used for prepared data
-simulations) have chunks of one sim and hold complete sims only, in the order written. Reopening a store for a run whose attributes
-differ is a :class:`StoreMismatch` naming the store, the attribute and both values.
+1. **One writer.** :func:`writing` holds the lock ``<store>.lock`` (``filelock.SoftFileLock``)
+   for a whole run; a second writer, on this machine or another one sharing the file system,
+   fails at once with :class:`StoreLocked` naming the holder. A lock left by a killed process
+   on the same host is stale and taken over.
+2. **Atomic creation.** A table's template (every variable, the ids, ``complete`` False) is
+   written by xarray (``to_zarr(compute=False)``) into a folder beside the store, then renamed
+   into place; so are the observed and inference Datasets. A kill leaves either nothing or
+   the whole group.
+3. **Growing.** New ids are appended by ``to_zarr(append_dim="sim", compute=False)``.
+   Reopening trims every ``sim`` array after the last complete sim, which repairs a kill in
+   between (arrays of other lengths, ids never written).
+4. **Chunks by position.** A task writes whole chunks (``to_zarr(region=...)``), then marks
+   them complete; a rerun rewrites every chunk not marked complete, and no two tasks write
+   one chunk.
+5. **Provenance checked.** The attrs recorded at creation are compared on every reopening
+   (:class:`StoreMismatch`), except :data:`~ensemble.conventions.PROVENANCE_KEYS`.
 """
 
 from __future__ import annotations
 
 import os
 import shutil
+import socket
+from contextlib import contextmanager
+from datetime import datetime, timezone
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import xarray as xr
 import zarr
 
-from .statistics import FIELDS
-
-PROVENANCE_KEYS = ("software", "command", "created", "config_hash")
+from .conventions import PROVENANCE_KEYS, digest, jsonable
 
 
 class StoreMismatch(ValueError):
     """A store holds data made with other settings than the run asks for."""
 
 
-def check_attrs(label: str, stored: dict, expect: dict) -> None:
-    """StoreMismatch unless ``stored[k] == expect[k]`` for every key of ``expect``."""
-    for key, want in expect.items():
+class StoreLocked(RuntimeError):
+    """Another process is writing the store."""
+
+
+def lock_path(path) -> Path:
+    """The lock file of the store at ``path``: ``<path>.lock``, beside it."""
+    path = Path(path)
+    return path.with_name(path.name + ".lock")
+
+
+def _holder(lock: Path) -> str:
+    """``pid P on host H since T`` from a lock file's marker (as far as it can be read)."""
+    try:
+        pid, host = (lock.read_text().splitlines() + ["?", "?"])[:2]
+        since = datetime.fromtimestamp(lock.stat().st_mtime, timezone.utc).isoformat(timespec="seconds")
+    except OSError:
+        return "another process"
+    return f"pid {pid} on host {host} since {since}"
+
+
+@contextmanager
+def writing(path) -> Iterator[None]:
+    """Hold the store's write lock for the enclosed block; :class:`StoreLocked` at once if
+    another live process holds it (a lock of a dead process on this host is taken over)."""
+    from filelock import SoftFileLock, Timeout
+
+    lock_file = lock_path(path)
+    lock = SoftFileLock(lock_file, timeout=0)
+    try:
+        lock.acquire()
+    except Timeout:
+        raise StoreLocked(f"store {path} is being written by {_holder(lock_file)} ({socket.gethostname()} is this "
+                          f"host); wait, or remove the lock {lock_file} if that process is gone") from None
+    try:
+        _remove_temporaries(Path(path))
+        yield
+    finally:
+        lock.release()
+
+
+def _temporary(path: Path, name: str) -> Path:
+    """A fresh folder beside the store ``path`` for building ``name`` before renaming it."""
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}-{name.replace('/', '-')}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    return tmp
+
+
+def _remove_temporaries(path: Path) -> None:
+    """Folders left beside the store by a writer killed while creating (called with the lock)."""
+    for tmp in path.parent.glob(f"{path.name}.tmp-*"):
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _differences(stored: dict, expect: dict) -> list[tuple[str, object, object]]:
+    """``(key, stored, expected)`` for every key of ``expect`` but the provenance keys whose
+    stored value differs."""
+    out = []
+    for key, want in jsonable(expect).items():
+        if key in PROVENANCE_KEYS:
+            continue
         have = stored.get(key, "<missing>")
         same = (have == want) if not isinstance(want, float) else (
             isinstance(have, (int, float)) and float(have) == want)
         if not same:
-            raise StoreMismatch(f"{label}: {key} is {have!r} in the store but the run asks for {want!r}; "
-                                "use another store (or group) for other settings")
+            out.append((key, have, want))
+    return out
+
+
+def same_attrs(stored: dict, expect: dict) -> bool:
+    """True if ``stored`` holds every non-provenance key of ``expect`` with its value."""
+    return not _differences(stored, expect)
+
+
+def check_attrs(label: str, stored: dict, expect: dict) -> None:
+    """StoreMismatch naming the first key of ``expect`` (but the provenance keys) whose
+    stored value differs."""
+    for key, have, want in _differences(stored, expect)[:1]:
+        raise StoreMismatch(f"{label}: {key} is {have!r} in the store but the run asks for {want!r}; "
+                            "use another store (or group) for other settings")
 
 
 def chunk_bounds(n: int, chunk: int) -> list[tuple[int, int]]:
@@ -62,101 +137,6 @@ def pending_chunks(complete: np.ndarray, chunk: int) -> list[tuple[int, int]]:
     return [(lo, hi) for lo, hi in chunk_bounds(complete.size, chunk) if not complete[lo:hi].all()]
 
 
-def _json(attrs: dict) -> dict:
-    return {k: (v.item() if isinstance(v, np.generic) else v) for k, v in attrs.items()}
-
-
-def write_dataset(ds: xr.Dataset, path, group: str | None = None) -> None:
-    """Write (replace) a Dataset as zarr v3, string coordinates as variable-length strings."""
-    text = np.dtypes.StringDType()
-    ds = ds.assign_coords({k: ds[k].astype(text) for k in ds.coords if ds[k].dtype.kind == "U"})
-    ds.to_zarr(path, group=group, mode="w", consolidated=False, zarr_format=3)
-
-
-def _fill(dtype) -> object:
-    kind = np.dtype(dtype).kind
-    return {"f": np.nan, "b": False, "i": 0, "u": 0}.get(kind)
-
-
-def _create(group: zarr.Group, name: str, dims: tuple, data=None, *, shape=None, dtype=None, chunks=None,
-            attrs=None, compressed=True) -> zarr.Array:
-    """An array with xarray's dimension names; written from ``data`` if given."""
-    if data is not None:
-        data = np.asarray(data)
-        if data.dtype.kind == "U":
-            data = data.astype(object).astype(np.dtypes.StringDType())
-        shape, dtype = data.shape, data.dtype
-    arr = group.create_array(name, shape=shape, dtype=dtype, chunks=chunks or shape, dimension_names=dims,
-                             fill_value=_fill(dtype),
-                             attributes=_json(attrs or {}), **({} if compressed else {"compressors": None}))
-    if data is not None:
-        arr[...] = data
-    return arr
-
-
-def _resize_sims(group: zarr.Group, n: int) -> None:
-    for arr in group.array_values():
-        dims = arr.metadata.dimension_names or ()
-        if dims and dims[0] == "sim" and arr.shape[0] != n:
-            arr.resize((n, *arr.shape[1:]))
-
-
-def _drop_unfinished_tail(group: zarr.Group) -> None:
-    """Trim every ``sim`` array of a reopened store after its last complete sim. A writer grows
-    the store, then writes the new ids, then the data; a kill in between leaves arrays of other
-    lengths or ids never written, and only ever after the last complete sim."""
-    complete = group["complete"][:]
-    done = np.flatnonzero(complete[: min(complete.size, group["sim"].shape[0])])
-    _resize_sims(group, int(done[-1]) + 1 if done.size else 0)
-
-
-# --- map stores -------------------------------------------------------------------------------
-
-def _cells(npix: int) -> np.ndarray:
-    return np.arange(npix, dtype=np.int64)
-
-
-def _cells_attrs(nside: int) -> dict:
-    return {"grid_name": "healpix", "level": int(np.log2(nside)), "indexing_scheme": "ring"}
-
-
-def _create_map_store(path: Path, chunk_size: int, npix: int, nside: int, attrs: dict) -> None:
-    """Create an empty store atomically (built beside ``path``, then renamed)."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    group = zarr.open_group(tmp, mode="w", attributes=_json(attrs))
-    _create(group, "maps", ("sim", "field", "cells"), shape=(0, 3, npix), dtype=np.float32,
-            chunks=(chunk_size, 3, npix), attrs={"units": attrs["units"],
-                                                   "long_name": "field, d/dtheta, (1/sin theta) d/dphi"},
-            compressed=False)
-    _create(group, "complete", ("sim",), shape=(0,), dtype=bool, chunks=(chunk_size,),
-            attrs={"long_name": "maps of this sim are written"})
-    _create(group, "sim", ("sim",), shape=(0,), dtype=np.int64, chunks=(chunk_size,))
-    _create(group, "field", ("field",), list(FIELDS))
-    _create(group, "cells", ("cells",), _cells(npix), attrs=_cells_attrs(nside))
-    os.rename(tmp, path)
-
-
-def write_observed_map(group: zarr.Group, observed: np.ndarray, attrs: dict, label: str) -> None:
-    """Write the observed map ``(3, npix)`` (float32) with ``attrs``; if the store has one, check its attrs."""
-    if "observed" in group:
-        check_attrs(f"{label} (observed map)", dict(group["observed"].attrs), attrs)
-        return
-    arr = _create(group, "observed", ("field", "cells"), shape=observed.shape, dtype=np.float32,
-                  attrs={**attrs, "units": group.attrs["units"]}, compressed=False)
-    arr[...] = np.asarray(observed, dtype=np.float32)
-
-
-def _simulate_chunk(path: str, generator, ids: np.ndarray, lo: int) -> int:
-    """Draw sims ``ids`` (positions ``lo…``), write their maps, then mark them complete."""
-    hi = lo + len(ids)
-    maps = generator.draw_batch(ids, dtype=np.float32)
-    group = zarr.open_group(path, mode="r+")
-    group["maps"][lo:hi] = maps
-    group["complete"][lo:hi] = True
-    return lo
-
-
 def sim_ids(sims) -> np.ndarray:
     """``sims`` (a range or a sequence of ints) as unique int64 ids ``(n,)``, in their order."""
     ids = np.asarray(list(sims), dtype=np.int64).reshape(-1)
@@ -166,186 +146,186 @@ def sim_ids(sims) -> np.ndarray:
     return ids
 
 
-def _new_ids(label: str, held: np.ndarray, sims) -> np.ndarray:
-    """The ids of ``sims`` not yet in the store, in their order; a range must continue a
-    contiguous store without a gap (as ``simulate`` appends)."""
-    ids = sim_ids(sims)
-    contiguous = held.size and np.array_equal(held, np.arange(held[0], held[0] + held.size))
-    if isinstance(sims, range) and contiguous and not held[0] <= sims.start <= held[-1] + 1:
-        raise StoreMismatch(f"{label}: holds sims {held[0]}..{held[-1]}; the run's sims "
-                            f"{sims.start}..{sims.stop - 1} would leave a gap or start before them")
-    return ids[~np.isin(ids, held)]
+def _text_coords(ds: xr.Dataset) -> xr.Dataset:
+    """String variables as variable-length strings (zarr v3 has no fixed-length string type)."""
+    text = np.dtypes.StringDType()
+    return ds.assign({k: ds[k].astype(object).astype(text) for k in ds.variables if ds[k].dtype.kind == "U"})
 
 
-def build_map_store(path, generator, sims, *, expect: dict, chunk_size: int = 16, observed=None,
-                    config: dict | None = None, client=None, num_threads: int | None = None,
-                    progress: bool = True) -> list[int]:
-    """Create, append to or resume the map store at ``path`` so that it holds ``sims``.
-
-    generator: a :class:`~ensemble.generators.MapGenerator`; sims: a range or a sequence of
-    unique ids (ids not yet held are appended in their order; a range must continue a
-    contiguous store without a gap); expect: ``nside, lmax, fwhm_arcmin, units``
-    recorded on creation and checked on reopening; chunk_size: sims per chunk (fixed at
-    creation); observed: optional ``(maps (3, npix), attrs)``; client: a distributed Client or
-    None (threads). Returns the start positions of the chunks written by this call.
-    """
-    from . import compute
-    from .provenance import provenance_attrs
-
+def write_dataset(ds: xr.Dataset, path, group: str | None = None) -> None:
+    """Write a Dataset as a new zarr v3 group atomically: built beside the store, then renamed
+    into ``path``/``group`` (replacing an earlier one)."""
     path = Path(path)
-    gen_attrs = _json(generator.attrs())
-    label = f"map store {path}"
-    if not path.exists():
-        npix = 12 * generator.nside**2
-        _create_map_store(path, chunk_size, npix, generator.nside,
-                          {**gen_attrs, **expect, "chunk_size": chunk_size, **provenance_attrs(config)})
-    group = zarr.open_group(path, mode="r+")
-    check_attrs(label, dict(group.attrs), {**gen_attrs, **expect})
-    _drop_unfinished_tail(group)
-    held = group["sim"][:]
-    new = _new_ids(label, held, sims)
-    if new.size:
-        _resize_sims(group, held.size + new.size)
-        group["sim"][held.size:] = new
-        held = np.concatenate([held, new])
-    if observed is not None:
-        write_observed_map(group, *observed, label)
-    chunk = int(group["maps"].chunks[0])
-    todo = pending_chunks(group["complete"][:], chunk)
-    from dask import delayed
-
-    tasks = [delayed(_simulate_chunk, pure=False)(str(path), generator, held[lo:hi], lo) for lo, hi in todo]
-    return compute.run(tasks, client, num_threads=num_threads, progress=progress)
+    final = path / group if group else path
+    tmp = _temporary(path, group or "root")
+    _text_coords(ds).to_zarr(tmp, mode="w", consolidated=False, zarr_format=3)
+    if group:
+        _require_groups(path, str(Path(group).parent))
+    old = final.with_name(final.name + f".old-{os.getpid()}") if final.exists() else None
+    if old is not None:
+        os.rename(final, old)
+    os.rename(tmp, final)
+    if old is not None:
+        shutil.rmtree(old)
 
 
-def open_sim_writer(path, nside: int, attrs: dict, *, expect: dict, config: dict | None = None) -> zarr.Group:
-    """The map store at ``path`` opened for :func:`append_sim` (created with chunks of one sim).
-
-    attrs: the maps' description (source, preparation), checked with ``expect`` on reopening;
-    a sim left unfinished at the end by an interrupted writer is dropped."""
-    from .provenance import provenance_attrs
-
-    path = Path(path)
-    label = f"map store {path}"
-    attrs = _json(attrs)
-    if not path.exists():
-        _create_map_store(path, 1, 12 * nside**2, nside, {**attrs, **expect, "chunk_size": 1,
-                                                          **provenance_attrs(config)})
-    group = zarr.open_group(path, mode="r+")
-    check_attrs(label, dict(group.attrs), {**attrs, **expect})
-    complete = group["complete"][:]
-    if (~complete[:-1] & complete[1:]).any():  # an unfinished sim followed by a finished one
-        raise StoreMismatch(f"{label}: unfinished sims before finished ones; not written by one writer")
-    _drop_unfinished_tail(group)
-    return group
+def _require_groups(path: Path, group: str) -> None:
+    """The root group at ``path`` and ``group`` inside it (metadata only; idempotent)."""
+    root = zarr.open_group(path, mode="a", zarr_format=3)
+    if group not in ("", "."):
+        root.require_group(group)
 
 
-def append_sim(group: zarr.Group, sim: int, maps: np.ndarray) -> int:
-    """Append simulation ``sim`` (maps ``(3, npix)``, cast to float32) to a store opened by
-    :func:`open_sim_writer`: it is marked complete after its maps are written. Returns its position."""
-    pos = group["sim"].shape[0]
-    _resize_sims(group, pos + 1)
-    group["sim"][pos] = int(sim)
-    group["maps"][pos] = np.asarray(maps, dtype=np.float32)
-    group["complete"][pos] = True
-    return pos
+# --- tables -------------------------------------------------------------------------------------
 
-
-def open_map_store(path, expect: dict | None = None, *, require_complete: bool = True) -> xr.Dataset:
-    """The store as a lazy Dataset (``maps`` dask-backed, chunked along ``sim``); checks
-    ``expect`` (e.g. ``nside, lmax, fwhm_arcmin, units``) and, by default, that every sim is
-    written."""
-    path = Path(path)
-    if not (path / "zarr.json").exists():
-        raise FileNotFoundError(f"map store {path}: not found (run `ensemble simulate` first)")
-    ds = xr.open_zarr(path, consolidated=False)
-    check_attrs(f"map store {path}", ds.attrs, expect or {})
-    if require_complete and not bool(ds.complete.all()):
-        missing = ds.sim.values[~ds.complete.values]
-        raise ValueError(f"map store {path}: {missing.size} sims are not written (first: {missing[:5].tolist()}); "
-                         "rerun `ensemble simulate` with the same config to complete it")
-    return ds
-
-
-# --- result stores ----------------------------------------------------------------------------
-
-def _coords_attr(ds: xr.Dataset, name: str) -> dict:
-    var = ds[name]
-    extra = [c for c in ds.coords if c not in ds.dims and set(ds[c].dims) <= set(var.dims)]
-    return {"coordinates": " ".join(extra)} if extra else {}
-
-
-def _create_results(group: zarr.Group, template: xr.Dataset, chunk: int) -> None:
+def _encoding(template: xr.Dataset, chunk: int) -> dict:
+    """Chunks of ``chunk`` sims for every sim variable; no compression of maps (float32 noise)."""
+    enc = {}
     for name, var in template.variables.items():
-        if name == "sim":
-            continue
-        attrs = {**var.attrs, **(_coords_attr(template, name) if name in template.data_vars else {})}
-        if "sim" in var.dims:
-            shape = (0, *var.shape[1:])
-            _create(group, name, var.dims, shape=shape, dtype=var.dtype, chunks=(chunk, *var.shape[1:]), attrs=attrs)
-        else:
-            _create(group, name, var.dims, var.values, attrs=attrs)
-    _create(group, "sim", ("sim",), shape=(0,), dtype=np.int64, chunks=(chunk,))
-    _create(group, "complete", ("sim",), shape=(0,), dtype=bool, chunks=(chunk,),
-            attrs={"long_name": "results of this sim are written"})
+        if var.dims and var.dims[0] == "sim":
+            enc[name] = {"chunks": (chunk, *var.shape[1:])}
+            if var.dtype == np.float32 and var.ndim == 3:
+                enc[name]["compressors"] = None
+    return enc
 
 
-def prepare_results(path, group: str, template: xr.Dataset, sims: np.ndarray, *, chunk_size: int,
-                    attrs: dict) -> tuple[list[tuple[int, int]], int]:
-    """Create or extend ``<group>/sims`` of the result store at ``path`` for ``sims``.
-
-    template: a (lazy) measurement Dataset with a ``sim`` dim (its structure is used, not its
-    values); attrs: the setup (source, thresholds, mask, directions) and provenance; an
-    existing group must match every non-provenance key. Returns the pending chunks
-    ``[(lo, hi), …]`` and the chunk size (an existing group keeps its own)."""
-    label = f"result store {path} group {group!r}"
-    root = zarr.open_group(path, mode="a")
-    if f"{group}/sims" not in root:
-        sub = root.require_group(group).create_group("sims", attributes=_json(attrs))
-        _create_results(sub, template.transpose("sim", ...), chunk_size)
-    sub = root[f"{group}/sims"]
-    check_attrs(label, dict(sub.attrs), {k: v for k, v in _json(attrs).items() if k not in PROVENANCE_KEYS})
-    _drop_unfinished_tail(sub)
-    held = sub["sim"][:]
-    if held.size > sims.size or not np.array_equal(held, sims[: held.size]):
-        raise StoreMismatch(f"{label}: holds sims {held[:3].tolist()}…{held[-3:].tolist()} ({held.size}), "
-                            f"which are not the first of the run's {sims.size} sims")
-    if sims.size > held.size:
-        _resize_sims(sub, sims.size)
-        sub["sim"][held.size:] = sims[held.size:]
-    chunk = int(sub["complete"].chunks[0])
-    return pending_chunks(sub["complete"][:], chunk), chunk
+def _sim_arrays(group: zarr.Group) -> list[zarr.Array]:
+    return [a for _, a in group.arrays() if (a.metadata.dimension_names or ("",))[0] == "sim"]
 
 
-def write_results(path, group: str, ds: xr.Dataset, lo: int, hi: int) -> None:
-    """Write the measurement ``ds`` (sims at positions ``lo:hi``), then mark them complete."""
-    sub = zarr.open_group(path, mode="r+")[f"{group}/sims"]
-    for name, var in ds.data_vars.items():
-        sub[name][lo:hi] = var.transpose("sim", ...).values
-    sub["complete"][lo:hi] = True
+def _trim(group: zarr.Group) -> None:
+    """Cut every ``sim`` array after the last complete sim (see the module doc, rule 3)."""
+    arrays = _sim_arrays(group)
+    n = min(a.shape[0] for a in arrays)
+    done = np.flatnonzero(group["complete"][:n])
+    keep = int(done[-1]) + 1 if done.size else 0
+    for arr in arrays:
+        if arr.shape[0] != keep:
+            arr.resize((keep, *arr.shape[1:]))
 
 
-def write_observed_results(path, group: str, ds: xr.Dataset) -> None:
-    """Write the observed map's measurement (no ``sim`` dim) to ``<group>/observed``."""
-    root = zarr.open_group(path, mode="r+")
-    if f"{group}/observed" in root:
-        del root[f"{group}/observed"]
-    sub = root[group].create_group("observed", attributes=_json(ds.attrs))
-    for name, var in ds.variables.items():
-        attrs = {**var.attrs, **(_coords_attr(ds, name) if name in ds.data_vars else {})}
-        _create(sub, name, var.dims, var.values, attrs=attrs)
-    sub.attrs["complete"] = True
+class Table:
+    """An open table of simulations (see the module doc) in the store ``path`` (group ``group``,
+    or the root): ids ``sims`` by position, ``complete`` flags and the chunk size."""
+
+    def __init__(self, path, group: str | None):
+        self.path, self.group = Path(path), group
+        node = zarr.open_group(self.path, mode="r", path=group or "", zarr_format=3)
+        self.sims = node["sim"][:]
+        self.complete = node["complete"][:]
+        self.chunk = int(node["complete"].chunks[0])
+
+    def pending(self) -> list[tuple[int, int]]:
+        return pending_chunks(self.complete, self.chunk)
 
 
-def has_observed_results(path, group: str) -> bool:
-    """True once ``<group>/observed`` is completely written."""
-    root = zarr.open_group(path, mode="r")
-    return f"{group}/observed" in root and bool(root[f"{group}/observed"].attrs.get("complete"))
+def write_chunk(path, group: str | None, ds: xr.Dataset, lo: int, hi: int) -> None:
+    """Write the ``sim`` variables of ``ds`` at positions ``lo:hi`` of a table, then mark them
+    complete (what a task does; the run's writer holds the lock)."""
+    keep = [n for n, v in ds.data_vars.items() if v.dims and v.dims[0] == "sim"]
+    data = ds[keep].drop_vars([c for c in ds.coords]).transpose("sim", ...)
+    region = {"sim": slice(lo, hi)}
+    data.to_zarr(path, group=group, region=region, consolidated=False, zarr_format=3)
+    flags = xr.Dataset({"complete": ("sim", np.ones(hi - lo, bool))})
+    flags.to_zarr(path, group=group, region=region, consolidated=False, zarr_format=3)
 
 
-def open_results(path, group: str = "default", part: str = "sims") -> xr.Dataset:
-    """A result group as a lazy Dataset: ``part="sims"`` (dim ``sim``) or ``"observed"``."""
-    root = zarr.open_group(path, mode="r")
-    if f"{group}/{part}" not in root:
-        raise FileNotFoundError(f"result store {path}: no group {group}/{part} (have: {sorted(root.group_keys())})")
-    return xr.open_zarr(path, group=f"{group}/{part}", consolidated=False)
+def open_table(path, group: str | None, template, sims, *, chunk: int, attrs: dict, label: str) -> Table:
+    """Create or reopen the table of ``sims`` in the store ``path`` (group ``group``) for a
+    writer holding the lock (:func:`writing`).
+
+    template: ``template(ids) -> xr.Dataset`` with dim ``sim`` = ids (lazy: only its structure
+    is written) holding every variable of the table but ``complete``; attrs: what the table
+    holds, recorded on creation and checked on reopening; chunk: sims per chunk (an existing
+    table keeps its own). Ids of ``sims`` not yet held are appended in their order.
+    """
+    path = Path(path)
+    ids = sim_ids(sims)
+    node = path / group if group else path
+    attrs = jsonable(attrs)
+    if not (node / "zarr.json").exists():
+        ds = template(ids)
+        ds = ds.assign(complete=("sim", np.zeros(ids.size, bool), {"long_name": "this sim is written"}))
+        ds = _text_coords(ds).assign_attrs(attrs)
+        tmp = _temporary(path, group or "root")
+        ds.to_zarr(tmp, mode="w", compute=False, consolidated=False, zarr_format=3, encoding=_encoding(ds, chunk))
+        if group:
+            _require_groups(path, str(Path(group).parent))
+        os.rename(tmp, node)
+    group_node = zarr.open_group(path, mode="r+", path=group or "", zarr_format=3)
+    _trim(group_node)
+    try:
+        check_attrs(label, dict(group_node.attrs), attrs)
+    except StoreMismatch:
+        if group is None or group_node["complete"][:].any():
+            raise
+        shutil.rmtree(node)  # nothing measured with the other settings yet: replaced
+        return open_table(path, group, template, sims, chunk=chunk, attrs=attrs, label=label)
+    held = group_node["sim"][:]
+    new = ids[~np.isin(ids, held)]
+    if new.size:  # xarray rewrites the group's attrs from the Dataset's: keep them
+        ds = template(new).drop_vars(lambda d: [n for n, v in d.variables.items() if "sim" not in v.dims])
+        ds = ds.assign(complete=("sim", np.zeros(new.size, bool))).assign_attrs(dict(group_node.attrs))
+        ds.to_zarr(path, group=group, mode="a", append_dim="sim", compute=False, consolidated=False, zarr_format=3)
+    return Table(path, group)
+
+
+def open_dataset(path, group: str | None = None) -> xr.Dataset:
+    """A group of a store as a lazy Dataset (dask-backed, chunked as stored)."""
+    return xr.open_zarr(path, group=group, consolidated=False)
+
+
+# --- map stores ---------------------------------------------------------------------------------
+
+def map_template(nside: int, units: str):
+    """``template(ids)`` of a map store: ``maps (sim, field, cell_ids)`` float32 [u, ∂θu,
+    ∂φu/sinθ] (lazy), the fields and the RING pixel ids with their xdggs attributes."""
+    import dask.array as da
+
+    from .conventions import FIELDS, PIXEL_DIM, cell_attrs
+
+    npix = 12 * int(nside) ** 2
+
+    def template(ids: np.ndarray) -> xr.Dataset:
+        maps = da.zeros((ids.size, len(FIELDS), npix), dtype=np.float32, chunks=(max(ids.size, 1), len(FIELDS), npix))
+        return xr.Dataset(
+            {"maps": (("sim", "field", PIXEL_DIM), maps,
+                      {"units": units, "long_name": "field, d/dtheta, (1/sin theta) d/dphi"})},
+            coords={"sim": ids, "field": list(FIELDS),
+                    PIXEL_DIM: (PIXEL_DIM, np.arange(npix, dtype=np.int64), cell_attrs(nside))})
+
+    return template
+
+
+def write_observed_map(path, maps: np.ndarray, attrs: dict) -> str:
+    """Write (or replace) the observed map ``(3, npix)`` of a map store as float32 with
+    ``attrs`` and its content hash ``observed_sha256``; returns the hash."""
+    from .conventions import PIXEL_DIM
+
+    values = np.asarray(maps, dtype=np.float32)
+    sha = digest(values)
+    group_attrs = dict(zarr.open_group(path, mode="r").attrs)  # xarray rewrites them: keep them
+    var = xr.Variable(("field", PIXEL_DIM), values,
+                      {**jsonable(attrs), "units": group_attrs.get("units", ""), "observed_sha256": sha})
+    exists = "observed" in zarr.open_group(path, mode="r")
+    xr.Dataset({"observed": var}, attrs=group_attrs).to_zarr(
+        path, mode="a", consolidated=False, zarr_format=3, encoding={} if exists else {"observed": {"compressors": None}})
+    return sha
+
+
+def observed_map(path) -> tuple[np.ndarray, dict] | None:
+    """``(observed map (3, npix) float32, attrs)`` of a map store, or None if it has none or
+    the stored values are not those recorded (a write that did not finish, a lost chunk)."""
+    group = zarr.open_group(path, mode="r")
+    if "observed" not in group:
+        return None
+    arr = group["observed"]
+    values, attrs = arr[...], dict(arr.attrs)
+    if attrs.get("observed_sha256") != digest(values):
+        return None
+    return values, attrs
+
+
+def set_attrs(path, attrs: dict, group: str | None = None) -> None:
+    """Update the attrs of a group of a store (by its writer, holding the lock)."""
+    zarr.open_group(path, mode="r+", path=group or "").attrs.update(jsonable(attrs))

@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .kernels import count_invalid
+from .conventions import UNSEEN
+from .kernels import BAD_LIMIT, count_invalid
 from .sphere import npix_to_nside
-
-UNSEEN = -1.6375e30
 
 
 def check_nside(npix: int, what: str) -> int:
@@ -21,7 +20,7 @@ def check_nside(npix: int, what: str) -> int:
 def bad_pixels(values: np.ndarray) -> np.ndarray:
     """Boolean mask of NaN, infinite and UNSEEN (|x| ≥ 1e30) values."""
     values = np.asarray(values)
-    return ~np.isfinite(values) | (np.abs(values) >= 1e30)
+    return ~np.isfinite(values) | (np.abs(values) >= BAD_LIMIT)
 
 
 def check_finite(values: np.ndarray, what: str, axes: dict[str, np.ndarray] | None = None) -> None:

@@ -41,7 +41,7 @@ def si_measurements(si_generator, galactic_footprint):
     parts = {name: [] for name in footprints}
     for start in range(0, 120, 20):
         maps = si_generator.draw_batch(range(start, start + 20))
-        maps = xr.DataArray(maps, dims=("sim", "field", "cells"), coords={"sim": np.arange(start, start + 20)})
+        maps = xr.DataArray(maps, dims=("sim", "field", "cell_ids"), coords={"sim": np.arange(start, start + 20)})
         for name, footprint in footprints.items():
             parts[name].append(statistics.measure(maps, footprint, thresholds, directions_nside=None))
     return {name: xr.concat(p, "sim") for name, p in parts.items()}, footprints

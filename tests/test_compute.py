@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import yaml
 
-from ensemble import cli, compute, config, measure, store
+from ensemble import cli, compute, config, runs, store
+from ensemble.ensembles import MapStore
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -35,23 +36,31 @@ def test_example_configs_validate(name):
 @pytest.mark.parametrize("data, field", [
     ({"generator": {"nside": 48}}, "generator"),
     ({"generator": {"kind": "no-such"}}, "generator"),
+    ({"generator": {"nside": 32, "lmax": 2000}}, "generator"),
+    ({"generator": {"nside": 32, "lmax": 100000}}, "generator"),
     ({"simulate": {"store": "x.zarr", "sims": {"start": 5, "stop": 5}}}, "simulate.sims"),
     ({"compute": {"scheduler": "gpu"}}, "compute"),
     ({"measure": {"results": "r.zarr", "thresholds": {"num": 0}}}, "measure.thresholds.num"),
+    ({"measure": {"results": "r.zarr", "thresholds": {"num": 1}}}, "measure.thresholds"),
+    ({"measure": {"results": "r.zarr", "mask": {"kind": "galactic-cut", "latitude_deg": -10}}},
+     "measure.mask.latitude_deg"),
+    ({"measure": {"results": "r.zarr", "mask": {"kind": "fits"}}}, "measure.mask"),
     ({"generator": {"nside": 16, "beam": 5}}, "generator.beam"),
+    (["not", "a", "mapping"], r"\(top\)"),
 ])
 def test_invalid_configs_name_the_field(tmp_path, data, field):
-    with pytest.raises(ValueError, match=rf"config .*run.yaml: invalid\n  {field}"):
+    with pytest.raises(ValueError, match=rf"config .*run.yaml: invalid\n  {field}|config .*run.yaml: expected"):
         config.load_config(write(tmp_path, data))
 
 
 def test_threads_and_jobqueue_without_the_package(monkeypatch):
-    with compute.scheduler("threads") as client:
-        assert client is None
+    with compute.scheduler("threads", num_threads=3) as executor:
+        assert executor.client is None and executor.workers == 3
+        assert sorted(executor.map(lambda x, y: x * y, [1, 2, 3], 10, label="test")) == [10, 20, 30]
     monkeypatch.setitem(sys.modules, "dask_jobqueue", None)  # as if it were not installed
     cfg = config.ComputeConfig(scheduler="jobqueue", jobqueue={"cluster": "SLURMCluster"})
     with pytest.raises(RuntimeError, match="dask-jobqueue"):
-        with compute.scheduler(cfg):
+        with compute.scheduler(**cfg.settings()):
             pass
 
 
@@ -62,23 +71,23 @@ def test_cli_simulate_measure_and_address(tmp_path, monkeypatch):
     path = write(tmp_path, RUN)
     assert cli.main(["simulate", str(path), "--quiet"]) == 0
     cfg = config.load_config(path)
-    ds = store.open_map_store("maps.zarr", cfg.generator.expect())
-    gen = config.build_generator(cfg.generator)
+    ds = store.open_dataset("maps.zarr")
+    gen = runs.generator(cfg.generator)
     np.testing.assert_array_equal(ds.maps.sel(sim=17).values, gen.draw(17).astype(np.float32))
     assert ds.attrs["anisotropy_strength"] == 0.5 and ds.observed.attrs["root_seed"] == 99
     with LocalCluster(processes=True, n_workers=2, threads_per_worker=1, dashboard_address=None) as cluster:
         assert cli.main(["measure", str(path), "--quiet", "--scheduler", cluster.scheduler_address,
                          "--chunk-size", "5"]) == 0
-    got = store.open_results("results.zarr")
+    got = store.open_dataset("results.zarr", "default/sims")
     assert got.alpha.data.chunksize[0] == 5 and got.attrs["mask"] == "|b|>20"
     # streamed on threads into another group gives the same numbers
     streamed = {**RUN, "measure": {**RUN["measure"], "source": "stream", "group": "streamed"}}
     assert cli.main(["measure", str(write(tmp_path, streamed, "stream.yaml")), "--quiet"]) == 0
-    again = store.open_results("results.zarr", "streamed")
+    again = store.open_dataset("results.zarr", "streamed/sims")
     for name in ("alpha", "D", "f"):
         np.testing.assert_array_equal(got[name].values, again[name].values)
-    np.testing.assert_array_equal(store.open_results("results.zarr", part="observed").D.values,
-                                  store.open_results("results.zarr", "streamed", part="observed").D.values)
+    np.testing.assert_array_equal(store.open_dataset("results.zarr", "default/observed").D.values,
+                                  store.open_dataset("results.zarr", "streamed/observed").D.values)
 
 
 def test_cli_reports_mismatch(tmp_path, monkeypatch, capsys):
@@ -87,6 +96,6 @@ def test_cli_reports_mismatch(tmp_path, monkeypatch, capsys):
     other = {**RUN, "generator": {**RUN["generator"], "fwhm_arcmin": 30.0}}
     assert cli.main(["simulate", str(write(tmp_path, other, "other.yaml")), "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert "map store maps.zarr: fwhm_arcmin is 60.0 in the store but the run asks for 30.0" in err
+    assert "map store maps.zarr: model_cl_sha256 is" in err and "in the store but the run asks for" in err
     with pytest.raises(FileNotFoundError, match="no-such.zarr"):
-        measure.StoreSource(tmp_path / "no-such.zarr")
+        MapStore(tmp_path / "no-such.zarr")

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from ensemble import masks, sphere, statistics
-from ensemble.validation import UNSEEN
+from ensemble.conventions import UNSEEN
 
 NSIDE = 16
 
@@ -25,7 +25,7 @@ def thresholds():
 def test_invalid_pixel_inside_mask(maps, thresholds, value, kind, field):
     maps[field, 100] = value
     name = statistics.FIELDS[field]
-    with pytest.raises(ValueError, match=rf"1 {kind}.* at sim 0, field {name}, pixel 100\)"):
+    with pytest.raises(ValueError, match=rf"the observed map \(unmasked pixels\): 1 invalid .*\(1 {kind}.* at field {name}, pixel 100\)"):
         statistics.measure(maps, masks.Footprint.full_sky(NSIDE), thresholds)
 
 

@@ -1,7 +1,6 @@
 """Inference: hand counts, calibration on SI maps, power against a planted anisotropy, laziness."""
 
 import dask
-import dask.array as da
 import numpy as np
 import pytest
 import scipy.stats
@@ -112,3 +111,17 @@ def test_reduction_is_lazy(small_ensemble):
     assert out.alpha.chunks is not None
     eager = inference.infer(obs, small_ensemble, combine=False)
     xr.testing.assert_identical(out.compute(), eager)
+
+
+def test_calibration_uses_the_statistic_tail():
+    """Each simulation's own Fisher statistic takes its p-values in the statistic's tail: for
+    values 1, 2, 3, 3 (two identical thresholds) the leave-one-out p-values are 4/4, 3/4, 2/4,
+    2/4 above and 1/4, 2/4, 4/4, 4/4 below: none of the four reaches a Fisher statistic of 3 above,
+    one below."""
+    sims = xr.DataArray(np.repeat([[1.0], [2.0], [3.0], [3.0]], 2, axis=1), dims=("sim", "nu"),
+                        coords={"nu": [0.0, 1.0]})
+    p_observed = xr.full_like(sims.isel(sim=0, drop=True), np.exp(-0.75))  # Fisher statistic 3
+    upper = inference.combine_thresholds(sims, p_observed, tail="upper")
+    lower = inference.combine_thresholds(sims, p_observed, tail="lower")
+    assert float(upper.fisher_statistic) == pytest.approx(3.0)
+    assert float(upper.calibrated_p) == pytest.approx(1 / 5) and float(lower.calibrated_p) == pytest.approx(2 / 5)

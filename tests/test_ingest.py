@@ -8,10 +8,13 @@ import shutil
 import healpy as hp
 import numpy as np
 import pytest
+import xarray as xr
 import yaml
 import zarr
 
-from ensemble import cli, config, ingest, lookalike, readers, store
+from ensemble import cli, config, lookalike, pipeline, planck, runs
+from ensemble.compute import Executor
+from ensemble.ensembles import MapStore
 from ensemble.prepare import prepare_e
 
 from .kill import run_and_kill
@@ -49,13 +52,24 @@ def client():
         yield c
 
 
+def ingest(cfg, executor=None):
+    """``ensemble ingest`` of a validated config, on ``executor`` (default: 2 threads)."""
+    return pipeline.ingest(runs.prepared_ensembles(cfg), cfg.ingest.stores, cfg.ingest.ids(),
+                           skip_bad_files=cfg.ingest.skip_bad_files,
+                           executor=executor or Executor(num_threads=2, progress=False))
+
+
+def open_maps(path):
+    return xr.open_zarr(path, consolidated=False)
+
+
 @pytest.fixture(scope="module")
 def built(tmp_path_factory, datadir, client):
     """The three stores ingested once on the 2-process cluster."""
     out = tmp_path_factory.mktemp("stores")
     stores = {"cmb+noise": out / "maps.zarr", "cmb": out / "cmb.zarr", "noise": out / "noise.zarr"}
     cfg = config.RunConfig.model_validate(run_config(datadir, stores))
-    reports = ingest.ingest(cfg, client, progress=False)
+    reports = ingest(cfg, Executor(client, progress=False))
     return stores, reports
 
 
@@ -63,7 +77,7 @@ def one_by_one(datadir, sim, parts):
     """Prepared float32 maps of ``parts`` of ``sim`` read by healpy, beam from the data file."""
     qu = sum(hp.read_map(datadir / f"dx12_v3_smica_{part}_mc_{sim:05d}_raw.fits", field=(1, 2), dtype=np.float64)
              for part in parts) * 1e6
-    beam = readers.read_beam(datadir / lookalike.component_map_name("smica", NSIDE_IN)).pol_beam
+    beam = planck.read_beam(datadir / lookalike.component_map_name("smica", NSIDE_IN)).pol_beam
     return prepare_e(qu[0], qu[1], beam_in=beam, nside_out=NSIDE_OUT).astype(np.float32)
 
 
@@ -73,46 +87,47 @@ def test_cluster_ingestion_equals_preparing_one_by_one(datadir, built):
         ("cmb+noise", PAIRS, {}), ("cmb", PAIRS, {}), ("noise", list(range(NSIMS)), {})]
     parts = {"cmb+noise": ("cmb", "noise"), "cmb": ("cmb",), "noise": ("noise",)}
     for kind, path in stores.items():
-        ds = store.open_map_store(path, {"nside": NSIDE_OUT, "lmax": 3 * NSIDE_OUT - 1, "fwhm_arcmin": 60.0,
-                                         "units": "uK"})
+        ds = open_maps(path)
+        assert {k: ds.attrs[k] for k in ("nside", "lmax", "fwhm_arcmin", "units")} == {
+            "nside": NSIDE_OUT, "lmax": 3 * NSIDE_OUT - 1, "fwhm_arcmin": 60.0, "units": "uK"}
         assert ds.maps.data.chunksize[0] == 1 and ds.attrs["sim_kind"] == kind
         np.testing.assert_array_equal(ds.sim.values, [s for s in range(NSIMS) if kind == "noise" or s != MISSING])
         for sim in ds.sim.values:
             np.testing.assert_array_equal(ds.maps.sel(sim=sim).values, one_by_one(datadir, sim, parts[kind]))
-    obs = readers.read_component_map(datadir / lookalike.component_map_name("smica", NSIDE_IN))
+    obs = planck.read_component_map(datadir / lookalike.component_map_name("smica", NSIDE_IN))
     expect = prepare_e(obs.q, obs.u, beam_in=obs.beam, nside_out=NSIDE_OUT).astype(np.float32)
-    ds = store.open_map_store(stores["cmb+noise"])
+    ds = open_maps(stores["cmb+noise"])
     np.testing.assert_array_equal(ds.observed.values, expect)
     assert ds.attrs["ffp10_skipped"] == {"cmb": [MISSING], "noise": []} and ds.attrs["prep_niter"] == 3
 
 
 def test_each_simulation_file_is_read_once_for_all_stores(tmp_path, datadir, built, monkeypatch):
     reads = collections.Counter()
-    read_qu = readers.read_qu
+    read_qu = planck.read_qu
 
     def counted(path, **kwargs):
         reads[path.name] += 1
         return read_qu(path, **kwargs)
 
-    monkeypatch.setattr(readers, "read_qu", counted)
+    monkeypatch.setattr(planck, "read_qu", counted)
     stores = {kind: tmp_path / path.name for kind, path in built[0].items()}
     cfg = config.RunConfig.model_validate(run_config(datadir, stores, sims=[0, 1, MISSING]))
-    reports = ingest.ingest(cfg, num_threads=2, progress=False)
-    assert [r.prepared for r in reports] == [[0, 1], [0, 1], [0, 1, MISSING]]
+    reports = ingest(cfg)
+    assert [sorted(r.prepared) for r in reports] == [[0, 1], [0, 1], [0, 1, MISSING]]
     sim_files = {name: n for name, n in reads.items() if "_mc_" in name}
-    assert sorted(sim_files) == sorted(readers.CMB_PATTERN.format(method="smica", k=k) for k in (0, 1)) + sorted(
-        readers.NOISE_PATTERN.format(method="smica", k=k) for k in (0, 1, MISSING))
+    assert sorted(sim_files) == sorted(planck.CMB_PATTERN.format(method="smica", k=k) for k in (0, 1)) + sorted(
+        planck.NOISE_PATTERN.format(method="smica", k=k) for k in (0, 1, MISSING))
     assert set(sim_files.values()) == {1}
     for kind, path in stores.items():
-        mine, theirs = store.open_map_store(path), store.open_map_store(built[0][kind])
+        mine, theirs = open_maps(path), open_maps(built[0][kind])
         np.testing.assert_array_equal(mine.maps.values, theirs.maps.sel(sim=mine.sim).values)
 
 
 SLOW_INGEST = """
 import sys, time
-from ensemble import cli, readers
+from ensemble import cli, planck
 
-read = readers.FFP10Simulations.read
+read = planck.FFP10Simulations.read
 
 
 def slow(self, k, **kwargs):
@@ -120,7 +135,7 @@ def slow(self, k, **kwargs):
     return read(self, k, **kwargs)
 
 
-readers.FFP10Simulations.read = slow
+planck.FFP10Simulations.read = slow
 sys.exit(cli.main(["ingest", {config!r}, "--scheduler", "threads", "--quiet"]))
 """
 
@@ -131,13 +146,12 @@ def test_resume_after_sigkill_prepares_only_the_rest(tmp_path, datadir, built):
                                                                sims={"start": 0, "stop": NSIMS}))
     run_and_kill(SLOW_INGEST.format(config=cfg_path), path, complete_at_least=4)
     group = zarr.open_group(path, mode="r")
-    sims, complete = group["sim"][:], group["complete"][:]  # a kill mid-append may leave them unequal
-    n = min(sims.size, complete.size)
-    held = sims[:n][complete[:n]]
+    sims, complete = group["sim"][:], group["complete"][:]
+    held = sims[complete]
     assert 4 <= held.size < len(PAIRS), "the kill must land mid-run"
-    chunks = {p: os.stat(path / "maps" / "c" / str(p) / "0" / "0").st_mtime_ns for p in range(held.size)}
-    report, = ingest.ingest(config.load_config(cfg_path), progress=False)
-    assert report.prepared == [s for s in PAIRS if s not in held]  # finished sims are not redone
+    chunks = {p: os.stat(path / "maps" / "c" / str(p) / "0" / "0").st_mtime_ns for p in np.flatnonzero(complete)}
+    report, = ingest(config.load_config(cfg_path))
+    assert sorted(report.prepared) == [s for s in PAIRS if s not in held]  # finished sims are not redone
     assert {p: os.stat(path / "maps" / "c" / str(p) / "0" / "0").st_mtime_ns for p in chunks} == chunks
     a, b = zarr.open_group(path, mode="r"), zarr.open_group(built[0]["cmb+noise"], mode="r")
     assert report.unavailable == [MISSING] and a.attrs["unavailable_sims"] == [MISSING]
@@ -149,46 +163,73 @@ def test_resume_after_sigkill_prepares_only_the_rest(tmp_path, datadir, built):
 def test_unreadable_file_fails_by_name_or_is_skipped(tmp_path, datadir, capsys):
     data = tmp_path / "data"
     shutil.copytree(datadir, data)
-    bad = data / readers.CMB_PATTERN.format(method="smica", k=7)
+    bad = data / planck.CMB_PATTERN.format(method="smica", k=7)
     bad.write_bytes(bad.read_bytes()[: bad.stat().st_size // 2])  # truncated
     path = tmp_path / "maps.zarr"
     cfg = run_config(data, {"cmb+noise": path})
     assert cli.main(["ingest", write_config(tmp_path / "a.yaml", cfg), "--scheduler", "threads", "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "1 simulation(s) could not be read" in err and f"sim 7: FitsFormatError: {bad}" in err and "truncated" in err
-    assert store.open_map_store(path).sim.values.tolist() == [s for s in PAIRS if s != 7]  # the readable ones
+    ensemble = MapStore(path)  # the readable ones; sim 7 is recorded as failed, not a gap
+    assert ensemble.sims.tolist() == [s for s in PAIRS if s != 7] and ensemble.failed == [7]
     cfg["ingest"]["skip_bad_files"] = True
     assert cli.main(["ingest", write_config(tmp_path / "b.yaml", cfg), "--quiet"]) == 0
     out = capsys.readouterr()
     assert "prepared 0 now" in out.out and bad.name in out.err
-    attrs = store.open_map_store(path).attrs
-    assert list(attrs["skipped_sims"]) == ["7"] and bad.name in attrs["skipped_sims"]["7"]
+    attrs = zarr.open_group(path, mode="r").attrs
+    assert list(attrs["failed_sims"]) == ["7"] and bad.name in attrs["failed_sims"]["7"]
+    shutil.copy(datadir / bad.name, bad)  # the file repaired: the rerun prepares it
+    assert cli.main(["ingest", write_config(tmp_path / "c.yaml", cfg), "--quiet"]) == 0
+    assert "prepared 1 now" in capsys.readouterr().out
+    assert MapStore(path).sims.tolist() == PAIRS and zarr.open_group(path, mode="r").attrs["failed_sims"] == {}
 
 
 def test_config_errors_name_the_file_and_field(tmp_path, datadir):
     good = run_config(datadir, {"cmb+noise": tmp_path / "m.zarr"})
-    cases = [
-        ({"source": {**good["source"], "colour": "blue"}}, "source: .*smica.*unexpected keyword argument 'colour'"),
-        ({"source": {"name": "nope"}}, "source: .*unknown source 'nope'"),
-        ({"ingest": {**good["ingest"], "stores": {"dust": "x.zarr"}}}, "ingest.stores.dust"),
+    invalid = [
         ({"ingest": {**good["ingest"], "preparation": {"nside_out": 33}}}, "ingest.preparation"),
+        ({"ingest": {**good["ingest"], "preparation": {"nside_out": 32, "lmax": 500}}}, "ingest.preparation"),
         ({"source": {**good["source"], "kind": "cmb"}}, "source.kind"),
-        ({"generator": {"nside": 64}}, "generator: .*differs from the prepared maps"),
     ]
-    for k, (update, match) in enumerate(cases):
+    for k, (update, match) in enumerate(invalid):
         path = write_config(tmp_path / f"c{k}.yaml", {**good, **update})
         with pytest.raises(ValueError, match=f"(?s)config {path}: invalid.*{match}"):
             config.load_config(path)
+    unbuildable = [  # valid YAML, refused when the source is built, before any work
+        ({"source": {**good["source"], "colour": "blue"}}, "source 'smica'.*colour"),
+        ({"source": {"name": "nope"}}, "source: unknown source 'nope'"),
+        ({"ingest": {**good["ingest"], "stores": {"dust": "x.zarr"}}}, "kind must be one of"),
+    ]
+    for k, (update, match) in enumerate(unbuildable):
+        with pytest.raises(ValueError, match=match):
+            runs.prepared_ensembles(config.load_config(write_config(tmp_path / f"u{k}.yaml", {**good, **update})))
     cfg = config.load_config(write_config(tmp_path / "ok.yaml", good))
-    assert cfg.measure.store == tmp_path / "m.zarr"  # measure defaults to the cmb+noise store
-    assert cfg.generator.expect() == {"nside": NSIDE_OUT, "lmax": 95, "fwhm_arcmin": 60.0, "units": "uK"}
+    assert runs.measured_store(cfg) == tmp_path / "m.zarr"  # measure defaults to the first ingested store
 
 
 def test_sources_and_lookalikes_commands(tmp_path, capsys):
     assert cli.main(["sources"]) == 0
     rows = capsys.readouterr().out.splitlines()
     assert rows[0].split() == ["name", "module", "description"]
-    assert any(r.split()[:2] == ["smica", "ensemble.sources"] for r in rows)
+    assert any(r.split()[:2] == ["smica", "ensemble.planck"] for r in rows)
     assert cli.main(["lookalikes", str(tmp_path), "--nside", "16", "--nsims", "3", "--missing-cmb", "1"]) == 0
-    sims = readers.FFP10Simulations(tmp_path, "smica")
+    sims = planck.FFP10Simulations(tmp_path, "smica")
     assert sims.ids.tolist() == [0, 2] and sims.skipped == {"cmb": [1], "noise": []}
+
+
+def test_readers_notes_reach_the_user_and_the_store(tmp_path, datadir, capsys):
+    """A file without POLCCONV, read by a worker thread: the assumption is warned of on the
+    terminal and recorded in the store (before, the warning was lost on two threads)."""
+    from astropy.io import fits
+
+    data = tmp_path / "data"
+    shutil.copytree(datadir, data)
+    quiet = data / planck.NOISE_PATTERN.format(method="smica", k=3)
+    fits.delval(quiet, "POLCCONV", ext=1)
+    path = tmp_path / "maps.zarr"
+    cfg = run_config(data, {"cmb+noise": path}, sims=[2, 3, 4])
+    assert cli.main(["ingest", write_config(tmp_path / "a.yaml", cfg), "--scheduler", "threads", "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert f"warning: {quiet} HDU 1: no POLCCONV keyword; assumed COSMO" in err
+    notes = zarr.open_group(path, mode="r").attrs["notes"]
+    assert list(notes) == ["3"] and any("assumed COSMO" in n for n in notes["3"])

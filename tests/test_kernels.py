@@ -51,8 +51,10 @@ def assert_equals_reference(maps, mask, nu, dnu):
     footprint = masks.Footprint(mask, weights_method="uniform")
     ref = reference_statistics(maps, mask, nu, dnu, np.ones(mask.sum()))
     thresholds = statistics.Thresholds(tuple(nu), dnu)
-    if np.any(ref["counts"] == 0):
-        with pytest.raises(ValueError, match="no unmasked pixel"):
+    lam = np.linalg.eigvalsh(ref["M"])
+    singular = (ref["counts"] > 0) & ~(ref["alpha"] > statistics.SINGULAR)  # a bin of one pixel: alpha = 0
+    if np.any(ref["counts"] == 0) or singular.any() or not lam[0] > statistics.SINGULAR * lam[-1]:
+        with pytest.raises(ValueError, match="no unmasked pixel|is not positive definite"):
             statistics.measure(maps, footprint, thresholds)
         return
     ds = statistics.measure(maps, footprint, thresholds)

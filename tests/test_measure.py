@@ -3,10 +3,12 @@
 import numpy as np
 import pytest
 
-from ensemble import generators, masks, measure, statistics, store
+from ensemble import generators, masks, pipeline, statistics, store
+from ensemble.compute import Executor
+from ensemble.ensembles import Generated, MapStore
+from ensemble.measurement import MeasurementSpec
 
 NSIDE, LMAX, NSIM = 32, 95, 64
-EXPECT = {"nside": NSIDE, "lmax": LMAX, "fwhm_arcmin": 0.0, "units": "dimensionless"}
 THRESHOLDS = statistics.Thresholds.uniform(-2, 2, 17)
 
 
@@ -28,13 +30,13 @@ def client():
         yield c
 
 
-def stream(path, footprint, sims=range(NSIM), thresholds=THRESHOLDS, observed=None, **kwargs):
-    source = measure.StreamSource(make_generator(), sims, EXPECT, observed=observed)
-    return measure.measure_ensemble(source, path, footprint, thresholds, progress=False, **kwargs)
+def stream(path, footprint, sims=range(NSIM), thresholds=THRESHOLDS, observed=None, executor=None, **kwargs):
+    return pipeline.measure(Generated(make_generator(), sims, observed), path, MeasurementSpec(footprint, thresholds),
+                            executor=executor or Executor(progress=False), **kwargs)
 
 
 def values(path, group="default", names=("alpha", "D", "tensor", "M", "f")):
-    ds = store.open_results(path, group)
+    ds = store.open_dataset(path, f"{group}/sims")
     return {name: ds[name].values for name in names} | {"sim": ds.sim.values, "complete": ds.complete.values}
 
 
@@ -45,10 +47,11 @@ def assert_identical(a, b):
 
 def test_results_do_not_depend_on_chunking_or_scheduler(tmp_path, footprint, client):
     reference = None
-    for label, chunk, kwargs in [("c8", 8, {}), ("c16", 16, {"num_threads": 2}), ("c64", 64, {}),
-                                 ("cluster16", 16, {"client": client})]:
+    for label, chunk, executor in [("c8", 8, Executor(num_threads=1, progress=False)),
+                                   ("c16", 16, Executor(num_threads=2, progress=False)), ("c64", 64, None),
+                                   ("cluster16", 16, Executor(client, progress=False))]:
         path = tmp_path / f"{label}.zarr"
-        stream(path, footprint, chunk_size=chunk, **kwargs)
+        stream(path, footprint, chunk_size=chunk, executor=executor)
         got = values(path)
         assert got["complete"].all() and np.array_equal(got["sim"], np.arange(NSIM))
         reference = reference or got
@@ -62,10 +65,10 @@ def test_results_do_not_depend_on_chunking_or_scheduler(tmp_path, footprint, cli
 
 def test_stored_equals_streamed(tmp_path, footprint, client):
     maps = tmp_path / "maps.zarr"
-    store.build_map_store(maps, make_generator(), range(NSIM), expect=EXPECT, chunk_size=16, client=client,
-                          progress=False)
-    measure.measure_ensemble(measure.StoreSource(maps, EXPECT), tmp_path / "stored.zarr", footprint, THRESHOLDS,
-                             progress=False)
+    pipeline.simulate(Generated(make_generator(), range(NSIM)), maps, chunk_size=16,
+                      executor=Executor(client, progress=False))
+    pipeline.measure(MapStore(maps), tmp_path / "stored.zarr", MeasurementSpec(footprint, THRESHOLDS),
+                     executor=Executor(progress=False))
     stream(tmp_path / "streamed.zarr", footprint, chunk_size=16)
     assert_identical(values(tmp_path / "stored.zarr"), values(tmp_path / "streamed.zarr"))
 
@@ -84,11 +87,11 @@ def test_append_resume_and_observed(tmp_path, footprint):
     assert again == [32, 48]  # only the unfinished and the new chunks
     stream(tmp_path / "once.zarr", footprint, chunk_size=16)
     assert_identical(values(tmp_path / "once.zarr"), values(path))
-    obs = store.open_results(path, part="observed")
+    obs = store.open_dataset(path, "default/observed")
     direct = statistics.measure(planted.draw(0).astype(np.float32), footprint, THRESHOLDS)
     np.testing.assert_array_equal(obs.alpha.values, direct.alpha.values)
     # the planted anisotropy is an outlier of the SI ensemble in D
-    assert float(obs.D) > np.percentile(store.open_results(path).D.values, 95)
+    assert float(obs.D) > np.percentile(store.open_dataset(path, "default/sims").D.values, 95)
 
 
 def test_other_thresholds_need_another_group(tmp_path, footprint):
@@ -101,7 +104,7 @@ def test_other_thresholds_need_another_group(tmp_path, footprint):
     with pytest.raises(store.StoreMismatch, match="mask is .galcut. in the store but the run asks for .full-sky."):
         stream(path, full, range(16))
     stream(path, full, range(16), thresholds=other, group="fullsky-9")
-    ds = store.open_results(path, "fullsky-9")
+    ds = store.open_dataset(path, "fullsky-9/sims")
     direct = statistics.measure(make_generator().draw_batch(range(16)).astype(np.float32), full, other)
     np.testing.assert_array_equal(ds.alpha.values, direct.alpha.values)
     np.testing.assert_array_equal(ds.nu.values, other.values)

@@ -113,7 +113,7 @@ def test_master_recovers_input_spectrum(toy_maps, weight):
 def test_ensemble_spectra_labels_and_residual(toy_maps):
     maps, _ = toy_maps
     bins = powerspec.Bins.uniform(10, 120, 10)
-    cells = xr.DataArray(maps[:20], dims=("sim", "cells"))
+    cells = xr.DataArray(maps[:20], dims=("sim", "cell_ids"))
     ds = powerspec.ensemble_spectra(cells, masks.galactic_cut(NSIDE, 12.7), bins=bins,
                                     bl=BEAM * pixel_window(NSIDE), data=maps[20])
     assert ds.cl.dims == ("sim", "band") and ds.residual.dims == ("band",)
@@ -140,11 +140,11 @@ def test_ensemble_spectra_is_lazy(toy_maps, weight):
         return dask.get(dsk, keys, **kwargs)
 
     with dask.config.set(scheduler=counting_scheduler):
-        ds = powerspec.ensemble_spectra(xr.DataArray(exploding, dims=("sim", "cells")), weight, lmax=64)
+        ds = powerspec.ensemble_spectra(xr.DataArray(exploding, dims=("sim", "cell_ids")), weight, lmax=64)
     assert calls == [] and ds.cl.chunks is not None
     with pytest.raises(AssertionError, match="block was computed"):
         ds.cl_mean.compute(scheduler="sync")
-    lazy = powerspec.ensemble_spectra(xr.DataArray(da.from_array(maps[:8], chunks=(3, -1)), dims=("sim", "cells")),
+    lazy = powerspec.ensemble_spectra(xr.DataArray(da.from_array(maps[:8], chunks=(3, -1)), dims=("sim", "cell_ids")),
                                       weight, lmax=64)
     eager = powerspec.ensemble_spectra(maps[:8], weight, lmax=64)
     xr.testing.assert_allclose(lazy.compute(), eager, rtol=1e-12)

@@ -4,7 +4,7 @@ import healpy as hp
 import numpy as np
 import pytest
 
-from ensemble import beams, lookalike, readers, sphere
+from ensemble import beams, planck, sphere
 from ensemble.generators import gaussian_alm
 from ensemble.pixwin import pixel_window
 from ensemble.prepare import PreparationConfig, analyse_e, e_transfer, prepare_alm, prepare_e
@@ -29,15 +29,15 @@ def known_sky(tmp_path_factory):
     iqu = np.concatenate([np.zeros((1, qu.shape[1])), qu])
     mask = np.ones(qu.shape[1])
     d = tmp_path_factory.mktemp("prepare")
-    paths = {order: lookalike.write_component_map(d / f"COM_CMB_IQU-smica_{order}.fits", iqu, mask=mask,
-                                                  fwhm_arcmin=FWHM_IN, ordering=order)
+    paths = {order: planck.write_component_map(d / f"COM_CMB_IQU-smica_{order}.fits", iqu, mask=mask,
+                                               fwhm_arcmin=FWHM_IN, ordering=order)
              for order in ("NESTED", "RING")}
     return e_true, paths
 
 
 def test_round_trip_recovers_harmonic_space_preparation(known_sky):
     e_true, paths = known_sky
-    maps = readers.read_component_map(paths["NESTED"])
+    maps = planck.read_component_map(paths["NESTED"])
     config = PreparationConfig(nside_out=NSIDE_OUT)
     out = config.prepare(maps.q, maps.u, maps.beam, nside_in=maps.nside)
     # the same operations in harmonic space: b_in and p_in cancel, leaving the 1° beam
@@ -53,7 +53,7 @@ def test_nested_and_ring_files_prepare_identically(known_sky):
     _, paths = known_sky
     out = []
     for order in ("NESTED", "RING"):
-        m = readers.read_component_map(paths[order])
+        m = planck.read_component_map(paths[order])
         assert m.attrs["ordering_in"] == order
         out.append(prepare_e(m.q, m.u, beam_in=m.beam, nside_out=NSIDE_OUT))
     np.testing.assert_array_equal(out[0], out[1])

@@ -1,15 +1,20 @@
 """`ensemble infer` and `ensemble query`: the stored inference equals `inference.infer` on the
-same data, its graph is lazy, and selections by label return the right rows."""
+same data, which reads only what it infers, lazily; selections by label return the right rows,
+and hostile selections are one-line errors."""
 
 import json
+import re
 import shutil
 
 import dask
+import dask.array as da
 import numpy as np
 import pytest
+import xarray as xr
 import yaml
+import zarr
 
-from ensemble import cli, inference, query, report, store
+from ensemble import cli, inference, query
 
 NSIDE, NSIM, GROUP = 32, 60, "galcut-17"
 
@@ -40,7 +45,7 @@ def built(tmp_path_factory):
 
 
 def in_memory(results, group=GROUP):
-    return (store.open_results(results, group, "observed").load(), store.open_results(results, group, "sims").load())
+    return query.open_part(results, group, "observed").load(), query.open_part(results, group, "sims").load()
 
 
 def assert_same(stored, expected):
@@ -53,12 +58,12 @@ def assert_same(stored, expected):
 
 def test_infer_writes_what_infer_computes(built):
     config, results = built
-    stored = query.open_any(results, GROUP, "inference").load()
+    stored = query.open_part(results, GROUP, "inference").load()
     assert_same(stored, inference.infer(*in_memory(results)))
     attrs = stored.attrs
     assert attrs["infer_estimator"] == "add-one" and attrs["infer_nu_range"] == [-2.0, 2.0]
     assert attrs["results_store"] == f"{results}/{GROUP}" and "config_hash" in attrs and "created" in attrs
-    sims_attrs = store.open_results(results, GROUP).attrs
+    sims_attrs = query.open_part(results, GROUP, "sims").attrs
     assert attrs["results_created"] == sims_attrs["created"] and attrs["mask"] == sims_attrs["mask"]
     assert attrs["observed_generator"] == "PlantedAnisotropy"
     assert float(stored.alpha_calibrated_p) < 0.05  # the planted anisotropy is seen
@@ -68,7 +73,7 @@ def test_infer_options_from_the_command_line(built, tmp_path):
     _, results = built
     copy = shutil.copytree(results, tmp_path / "copy.zarr")
     assert cli.main(["infer", str(copy), "--estimator", "exact", "--nu-range", "-1", "1", "--quiet"]) == 0
-    stored = query.open_any(copy, None, "inference").load()
+    stored = query.open_part(copy, None, "inference").load()
     assert_same(stored, inference.infer(*in_memory(copy), estimator="exact", nu_range=(-1.0, 1.0)))
     assert stored.attrs["infer_estimator"] == "exact"
 
@@ -77,21 +82,28 @@ def refuse(*args, **kwargs):
     raise RuntimeError("computed while building the graph")
 
 
-def test_inference_graph_is_lazy(built):
+def poisoned(ds, names):
+    """``ds`` with the variables ``names`` replaced by dask arrays that fail when read."""
+    return ds.assign({n: ds[n].copy(data=da.from_delayed(dask.delayed(refuse)(), ds[n].shape, ds[n].dtype))
+                      for n in names})
+
+
+def test_infer_reads_only_what_it_infers(built):
     _, results = built
-    with dask.config.set(scheduler=refuse):
-        observed = query.open_any(results, GROUP, "observed")
-        sims = query.open_any(results, GROUP, "sims")
-        assert sims.alpha.chunks is not None and sims.alpha.data.chunksize[0] == 20
-        graph = report.inference_graph(observed, sims)
-        with pytest.raises(RuntimeError, match="computed while"):
-            graph.compute()  # the guard would catch any compute above
-    assert_same(graph.compute(), inference.infer(*in_memory(results)))
+    observed, sims = query.open_part(results, GROUP, "observed"), query.open_part(results, GROUP, "sims")
+    assert sims.alpha.chunks is not None
+    with dask.config.set(scheduler=refuse):  # all but the flags `complete`, read at once
+        lazy = inference.infer(observed, sims.drop_vars("complete"), combine=False)
+    assert lazy.alpha.chunks is not None
+    unread = ["tensor", "M", "f", "bin_pixels", "axis", "field_mean", "field_std"]
+    out = inference.infer(poisoned(observed, unread), poisoned(sims, unread))
+    assert_same(out, inference.infer(*in_memory(results)))
+    xr.testing.assert_identical(lazy.compute(), inference.infer(*in_memory(results), combine=False))
 
 
 def test_select_by_label(built):
     _, results = built
-    ds = query.open_any(results, GROUP, "inference")
+    ds = query.open_part(results, GROUP, "inference")
     row = query.select(ds, "alpha", nu="0.1")
     nearest = int(np.argmin(np.abs(ds.nu.values - 0.1)))
     assert row.nu.values.tolist() == [ds.nu.values[nearest]] == [0.0]
@@ -99,7 +111,7 @@ def test_select_by_label(built):
     band = query.select(ds, ["alpha", "D"], nu="-1:1")
     assert band.nu.values.tolist() == [v for v in ds.nu.values if -1 <= v <= 1]
     assert band.D.values.tolist() == ds.D.values.tolist()
-    sims = query.open_any(results, GROUP, "sims")
+    sims = query.open_part(results, GROUP, "sims")
     two = query.select(sims, "alpha", sim="3:5", nu="-0.5:0.5")
     assert two.sim.values.tolist() == [3, 4]
     assert np.array_equal(two.alpha.values, sims.alpha.sel(sim=[3, 4], nu=slice(-0.5, 0.5)).values)
@@ -108,7 +120,7 @@ def test_select_by_label(built):
 
 def test_query_table_and_json_by_label(built, capsys):
     _, results = built
-    sims = store.open_results(results, GROUP)
+    sims = query.open_part(results, GROUP, "sims")
     assert cli.main(["query", str(results), "--part", "sims", "--sim", "3:5", "--nu=-0.5:0.5", "--var",
                      "alpha,D", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
@@ -118,7 +130,7 @@ def test_query_table_and_json_by_label(built, capsys):
 
     assert cli.main(["query", str(results), "--nu", "0"]) == 0  # inference part by default
     text = capsys.readouterr().out
-    stored = query.open_any(results, GROUP, "inference")
+    stored = query.open_part(results, GROUP, "inference")
     rows = {line.split()[0]: float(line.split()[1]) for line in text.split("alpha:")[1].split("\n\n")[0].splitlines()[2:]}
     expect = stored.alpha.sel(nu=0.0)
     assert list(rows) == stored.result.values.tolist()
@@ -131,11 +143,11 @@ def test_query_table_and_json_by_label(built, capsys):
 def test_unknown_names_list_what_exists(built, capsys):
     _, results = built
     with pytest.raises(ValueError, match=r"no variable 'nope' \(have: \['D', 'alpha', 'alpha_calibrated_p'"):
-        query.select(query.open_any(results, GROUP, "inference"), ["alpha", "nope"])
+        query.select(query.open_part(results, GROUP, "inference"), ["alpha", "nope"])
     with pytest.raises(ValueError, match=rf"no group 'other' \(have: \['{GROUP}'\]\)"):
-        query.open_any(results, "other")
+        query.open_part(results, "other")
     with pytest.raises(ValueError, match=r"no simulation with id 100: \(have ids 0..59\)"):
-        query.select(query.open_any(results, GROUP, "sims"), "D", sim="100:")
+        query.select(query.open_part(results, GROUP, "sims"), "D", sim="100:")
     assert cli.main(["query", str(results), "--part", "observed", "--var", "Dee"]) == 2
     err = capsys.readouterr().err
     assert "no variable 'Dee'" in err and "'alpha'" in err and "'tensor'" in err
@@ -145,4 +157,57 @@ def test_missing_inference_part_is_named(tmp_path, built):
     _, results = built
     copy = shutil.copytree(results, tmp_path / "copy.zarr", ignore=shutil.ignore_patterns("inference"))
     with pytest.raises(ValueError, match=r"no part 'inference' \(run `ensemble infer` first\) \(have: \['observed', 'sims'\]\)"):
-        query.open_any(copy, GROUP, "inference")
+        query.open_part(copy, GROUP, "inference")
+
+
+@pytest.mark.parametrize("option,text,message", [
+    ("sim", "1.7", "--sim 1.7: expected a simulation id (an integer) or a range a:b"),
+    ("sim", "abc", "--sim abc: expected a simulation id (an integer) or a range a:b"),
+    ("sim", "3:x", "--sim 3:x: expected a simulation id (an integer) or a range a:b"),
+    ("nu", "50", "--nu 50: outside the thresholds -2..2 (the nearest is taken within half a bin, 0.125)"),
+    ("nu", "5:9", "--nu 5:9: no threshold in [5, 9] (thresholds -2..2)"),
+    ("nu", "nan", "--nu nan: expected a threshold (a number) or a range a:b"),
+    ("nu", "inf", "--nu inf: expected a threshold (a number) or a range a:b"),
+])
+def test_hostile_selections_are_named(built, option, text, message):
+    _, results = built
+    sims = query.open_part(results, GROUP, "sims")
+    with pytest.raises(ValueError) as err:
+        query.select(sims, "alpha", **{option: text})
+    assert str(err.value) == message
+
+
+def test_nearest_threshold_within_half_a_bin(built):
+    _, results = built
+    ds = query.open_part(results, GROUP, "inference")
+    assert query.select(ds, "alpha", nu="2.12").nu.values.tolist() == [2.0]
+    assert query.select(ds, "alpha", nu=-2.1).nu.values.tolist() == [-2.0]
+
+
+def test_a_map_store_is_not_a_result_store(built):
+    config, _ = built
+    maps = config.parent / "maps.zarr"
+    message = f"{maps} is a map store (made by `ensemble simulate`/`ingest`), not a result store"
+    for call in (lambda: query.groups(maps), lambda: query.open_part(maps, None, "sims")):
+        with pytest.raises(ValueError, match=re.escape(message)):
+            call()
+
+
+def test_unmeasured_sims_are_left_out_with_a_note(built, tmp_path, capsys):
+    _, results = built
+    copy = shutil.copytree(results, tmp_path / "partial.zarr")
+    zarr.open_group(copy / GROUP / "sims", mode="r+")["complete"][55:] = False
+    sims = query.open_part(copy, GROUP, "sims")
+    out = query.select(sims, "D")
+    assert out.sim.values.tolist() == list(range(55))
+    note = "5 of 60 simulations are not measured yet and are left out (ids [55, 56, 57, 58, 59])"
+    assert out.attrs["note"] == note
+    assert query.to_table(out).startswith(f"note: {note}\n")
+    assert json.loads(query.to_json(out))["D"]["attrs"]["note"] == note
+    assert "note" not in query.select(sims, "D", sim="3:5").attrs
+    with pytest.raises(ValueError, match=r"^no measured simulation with id 58 \(not measured yet; rerun"):
+        query.select(sims, "D", sim="58")
+    with pytest.raises(ValueError, match=r"5 of 60 simulations are not measured yet \(ids \[55, 56, 57, 58, 59\]\)"):
+        inference.infer(query.open_part(copy, GROUP, "observed"), sims)
+    assert cli.main(["query", str(copy), "--part", "sims", "--var", "D"]) == 0
+    assert capsys.readouterr().out.startswith(f"note: {note}")

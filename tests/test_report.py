@@ -1,5 +1,5 @@
-"""`ensemble report`: every figure as a valid PNG, the summary equal to the stored inference,
-the EE spectra of the sims unbiased against the input spectrum, and the mask checked."""
+"""`ensemble report`: every figure as a valid PNG, the summary and tables equal to the stored
+inference, the EE spectra of the sims unbiased against the input spectrum, and the mask checked."""
 
 import json
 
@@ -10,7 +10,8 @@ from ensemble import beams, cli, generators, powerspec, query, report
 from tests.test_query import GROUP, NSIDE, NSIM, build_store
 
 PNG = b"\x89PNG\r\n\x1a\n"
-FIGURES = ("alpha", "D", "alpha_distribution", "correlation", "spectra")
+FIGURES = ("alpha", "alpha_correlation", "alpha_distribution", "trace", "D", "spectra")
+TEXTS = ("summary.json", "summary.txt", "tables.txt")
 SPECTRA_SIMS = 30
 
 
@@ -33,7 +34,7 @@ def test_every_figure_is_a_png(reported):
 def test_summary_equals_the_inference_store(reported):
     _, results, out = reported
     numbers = json.loads((out / "summary.json").read_text())
-    stored = query.open_any(results, GROUP, "inference").load()  # written by `report` itself
+    stored = query.open_part(results, GROUP, "inference").load()  # written by `report` itself
     assert numbers["alpha_fisher_p"] == float(stored.alpha_fisher_p)
     assert numbers["alpha_calibrated_p"] == float(stored.alpha_calibrated_p)
     assert numbers["D"] == float(stored.D.sel(result="value")) and numbers["D_p"] == float(stored.D.sel(result="p"))
@@ -43,11 +44,24 @@ def test_summary_equals_the_inference_store(reported):
     assert numbers["spectra"]["n_sims"] == SPECTRA_SIMS
     text = (out / "summary.txt").read_text()
     assert f"alpha_calibrated_p      {numbers['alpha_calibrated_p']}" in text
+    assert (out / "tables.txt").read_text() == report.tables(stored)
+
+
+def test_tables_hold_every_inferred_statistic(reported):
+    _, results, out = reported
+    stored = query.open_part(results, GROUP, "inference").load()
+    text = report.tables(stored)
+    for name in ("alpha", "trace"):
+        block = text.split(f"{name}: rows nu; columns result\n")[1].split("\n\n")[0].splitlines()
+        assert block[0].split() == ["nu", "value", "median", "low", "high", "p"]
+        rows = np.array([[float(v) for v in line.split()] for line in block[1:]])
+        np.testing.assert_allclose(rows[:, 1:], stored[name].values, rtol=1e-5)
+    assert "D: columns result" in text
 
 
 def test_spectra_of_the_sims_recover_the_input_spectrum(reported):
     config, results, _ = reported
-    mask = query.open_any(results, GROUP, "sims").attrs
+    mask = query.open_part(results, GROUP, "sims").attrs
     from ensemble import masks
 
     footprint = masks.Footprint(masks.galactic_cut(NSIDE, 12.7))
@@ -67,8 +81,8 @@ def test_report_of_a_store_without_maps_or_config(reported, tmp_path, capsys):
     _, results, _ = reported
     out = tmp_path / "bare"
     assert cli.main(["report", str(results), "--out", str(out), "--quiet"]) == 0
-    assert sorted(p.name for p in out.iterdir()) == sorted(
-        [f"{n}.png" for n in FIGURES if n != "spectra"] + ["summary.json", "summary.txt"])
+    expect = [f"{n}.png" for n in FIGURES if n != "spectra"] + list(TEXTS)
+    assert sorted(p.name for p in out.iterdir()) == sorted(expect)
     assert "spectra" not in json.loads((out / "summary.json").read_text())
     code = cli.main(["report", str(results), "--out", str(out), "--maps", str(results.parent / "maps.zarr"),
                      "--galactic-cut", "20", "--quiet"])

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from ensemble import masks, sensitivity, statistics
+from ensemble.compute import Executor
 
 
 def test_bandpass_values():
@@ -39,7 +40,7 @@ def test_noise_is_scaled_to_gamma(study):
 
 
 def test_noise_dilutes_the_anisotropy(study):
-    out = study.run(progress=False)
+    out = study.run(Executor(progress=False))
     d = out.D.sel(result="value").values
     assert np.all(np.diff(d) < 0)  # γ = ∞, 2, 1, 0.5
     assert float(out.D.sel(result="p", gamma=np.inf)) < 0.02

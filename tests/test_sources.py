@@ -8,8 +8,10 @@ import healpy as hp
 import numpy as np
 import pytest
 
-from ensemble import lookalike, readers, sources, statistics, theory
+from ensemble import ensembles, lookalike, planck, sources, statistics, theory
 from ensemble.beams import gaussian_beam
+from ensemble.healpix_fits import write_healpix_table
+from ensemble.masks import Footprint
 from ensemble.prepare import PreparationConfig, prepare_e
 
 NSIDE = 64
@@ -46,7 +48,8 @@ def test_builtins_are_registered():
     names = [row[0] for row in sources.list_sources()]
     assert {"smica", "nilc", "sevem", "commander", "synthetic"} <= set(names)
     rows = {row[0]: row for row in sources.list_sources()}
-    assert rows["smica"][1] == "ensemble.sources" and "SMICA" in rows["smica"][2]
+    assert rows["smica"][1] == "ensemble.planck" and "SMICA" in rows["smica"][2]
+    assert rows["synthetic"][1] == "ensemble.sources"
     assert sources.get_source("nilc").pipeline == "nilc"
     with pytest.raises(KeyError, match="unknown source 'nope'; available: .*smica"):
         sources.get_source("nope")
@@ -61,13 +64,29 @@ def test_smica_simulation_is_cmb_plus_noise_prepared_like_the_data(datadir):
     # independent path: healpy reads the two files, the file's beam is used for the sims
     qu = sum(hp.read_map(datadir / f"dx12_v3_smica_{kind}_mc_00002_raw.fits", field=(1, 2), dtype=np.float64)
              for kind in ("cmb", "noise")) * 1e6
-    beam = readers.read_beam(datadir / lookalike.component_map_name("smica", NSIDE)).pol_beam
+    beam = planck.read_beam(datadir / planck.component_map_name("smica", NSIDE)).pol_beam
     expect = prepare_e(qu[0], qu[1], beam_in=beam, nside_out=32)
+    attrs = ens.attrs()
     np.testing.assert_allclose(ens.draw(2), expect, rtol=1e-10, atol=1e-12 * np.abs(expect).max())
     assert ens.draw_batch([0, 2]).shape == (2, 3, 12 * 32**2)
-    attrs = ens.attrs()
-    assert attrs["ffp10_skipped"] == {"cmb": [1], "noise": []} and attrs["nside"] == 32
-    assert attrs["beam"].startswith("POL_BEAM")
+    assert ens.attrs() == attrs and attrs["nside"] == 32 and attrs["units"] == "uK"
+    assert attrs["beam"].startswith("POL_BEAM") and attrs["sim_kind"] == "cmb+noise"
+    assert src.listing()["ffp10_skipped"] == {"cmb": [1], "noise": []} and src.listing()["ffp10_n"] == 2
+
+
+def test_prepared_ensemble_is_an_ensemble(datadir):
+    src = sources.get_source("smica", data_dir=datadir, kind="noise")
+    ens = src.prepared(PreparationConfig(nside_out=16, fwhm_out_arcmin=120.0))
+    assert isinstance(ens, ensembles.Ensemble) and ens.source is src
+    assert (ens.nside, ens.lmax) == (16, 47) and ens.sims.dtype == np.int64 and ens.sims.tolist() == [0, 1, 2]
+    batch = ens.draw_batch(np.array([2, 0]), dtype=np.float32)
+    assert batch.shape == (2, 3, 12 * 16**2) and batch.dtype == np.float32
+    np.testing.assert_array_equal(batch[1], ens.draw(0).astype(np.float32))
+    maps, attrs = ens.observed()
+    assert maps.shape == (3, 12 * 16**2) and maps.dtype == np.float64
+    assert attrs["file"] == str(src.observed_path()) and attrs["polcconv"] == "COSMO" and attrs["notes"] == []
+    assert attrs["beam"].startswith("POL_BEAM") and attrs["ordering_in"] == "NESTED"
+    np.testing.assert_array_equal(maps, ens.prepare(src.observed()))
 
 
 def test_simulation_nside_must_match_the_data(tmp_path, datadir):
@@ -75,8 +94,8 @@ def test_simulation_nside_must_match_the_data(tmp_path, datadir):
         (tmp_path / f.name).symlink_to(f)
     sky = lookalike.sky_iqu(32, np.random.default_rng(0)) * 1e-6
     for kind in ("cmb", "noise"):
-        lookalike.write_healpix_table(tmp_path / f"dx12_v3_smica_{kind}_mc_00000_raw.fits",
-                                      dict(zip(lookalike.COMP_MAP_COLUMNS[:3], sky)))
+        write_healpix_table(tmp_path / f"dx12_v3_smica_{kind}_mc_00000_raw.fits",
+                            dict(zip(planck.COMP_MAP_COLUMNS[:3], sky)))
     with pytest.raises(ValueError, match="simulation 0 .* has Nside 32 but the observed map .*smica.* has Nside 64"):
         sources.get_source("smica", data_dir=tmp_path).simulation(0)
 
@@ -101,11 +120,12 @@ def test_plugin_is_discovered_through_the_entry_point_group_and_measured(plugin,
     assert ("toy-pipeline", PLUGIN_MODULE, found["toy-pipeline"].description) in sources.list_sources()
     src = sources.get_source("toy-pipeline", data_dir=datadir)
     config = PreparationConfig(nside_out=32)
-    observed = src.prepared(config).observed()
-    direct = readers.read_component_map(datadir / lookalike.component_map_name("toy", NSIDE))
+    observed, attrs = src.prepared(config).observed()
+    direct = planck.read_component_map(datadir / planck.component_map_name("toy", NSIDE))
     np.testing.assert_array_equal(observed, config.prepare(direct.q, direct.u, direct.beam))
-    mask = readers.read_mask(datadir / lookalike.MASK_NAME.format(nside=NSIDE), nside_out=32)
-    ds = statistics.measure(observed, mask.footprint(), statistics.Thresholds.uniform(-2, 2, 9))
+    assert attrs["file"] == str(datadir / planck.component_map_name("toy", NSIDE))
+    footprint = Footprint.from_fits(datadir / planck.MASK_NAME.format(nside=NSIDE), 32)
+    ds = statistics.measure(observed, footprint, statistics.Thresholds.uniform(-2, 2, 9))
     assert np.all((ds.alpha > 0) & (ds.alpha <= 1)) and float(ds.D) >= 1
     assert src.simulation_ids().tolist() == [0, 2]
 
@@ -120,11 +140,11 @@ def test_broken_plugins_are_skipped_with_a_warning(tmp_path, monkeypatch):
     (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: broken\nVersion: 0.1\n")
     (dist / "entry_points.txt").write_text(
         "[ensemble.sources]\nmissing = no_such_module_xyz:Source\nnotasource = json:JSONDecoder\n"
-        "smica = ensemble.sources:SyntheticSource\nnilc = ensemble.sources:NilcSource\n")
+        "smica = ensemble.sources:SyntheticSource\nnilc = ensemble.planck:NilcSource\n")
     monkeypatch.syspath_prepend(str(tmp_path))
     with pytest.warns(RuntimeWarning) as caught:
         found = sources.available_sources()
     messages = " ".join(str(w.message) for w in caught)
     assert "'missing'" in messages and "'notasource'" in messages and "name is taken" in messages
     assert "'nilc'" not in messages  # the built-in's own entry point is not a clash
-    assert found["smica"] is sources.SmicaSource and "missing" not in found and "notasource" not in found
+    assert found["smica"] is planck.SmicaSource and "missing" not in found and "notasource" not in found

@@ -83,3 +83,21 @@ def test_nside_validation():
     assert sphere.npix_to_nside(12 * 64**2) == 64
     with pytest.raises(ValueError, match="not a HEALPix map"):
         sphere.npix_to_nside(1000)
+
+
+def test_nest_ring_reorder_matches_healpy():
+    x = np.random.default_rng(0).standard_normal((2, sphere.nside_to_npix(16)))
+    np.testing.assert_array_equal(sphere.nest_to_ring(x), hp.reorder(x, n2r=True))
+    np.testing.assert_array_equal(sphere.ring_to_nest(x), hp.reorder(x, r2n=True))
+    out = np.empty_like(x[0])
+    np.testing.assert_array_equal(sphere.nest_to_ring(x[0].astype(np.float32), out=out, scale=2.0),
+                                  2.0 * hp.reorder(x[0].astype(np.float32), n2r=True))
+
+
+def test_downgrade_mask_matches_ud_grade():
+    mask = (np.random.default_rng(1).random(sphere.nside_to_npix(16)) > 0.3).astype(float)
+    np.testing.assert_allclose(sphere.downgrade_mask(mask, 4), hp.ud_grade(mask, 4), rtol=1e-12)
+    nested = hp.reorder(mask, r2n=True)
+    np.testing.assert_allclose(sphere.downgrade_mask(nested, 4, "NESTED"), hp.ud_grade(mask, 4), rtol=1e-12)
+    with pytest.raises(ValueError, match="cannot downgrade a mask of Nside 16 to 32"):
+        sphere.downgrade_mask(mask, 32)

@@ -1,35 +1,37 @@
-"""Map stores: regeneration, append, resume after SIGKILL, attribute mismatches."""
+"""Map stores through the store protocol: regeneration, append, resume after SIGKILL, repairs
+and attribute mismatches."""
 
 import os
 
 import numpy as np
 import pytest
+import xarray as xr
 import zarr
 
-from ensemble import generators, store
+from ensemble import generators, pipeline, spectra, store
+from ensemble.ensembles import Generated, MapStore
 
 from .kill import run_and_kill
 
 NSIDE, LMAX = 16, 47
-EXPECT = {"nside": NSIDE, "lmax": LMAX, "fwhm_arcmin": 30.0, "units": "dimensionless"}
 
 
-def make_generator(root_seed=11):
-    from ensemble.beams import gaussian_beam
-
-    return generators.GaussianSI(generators.toy_spectrum(LMAX), NSIDE, root_seed=root_seed,
-                                 bl=gaussian_beam(30.0, LMAX, spin=2))
+def make_generator(root_seed=11, **settings):
+    return spectra.gaussian_si(nside=NSIDE, fwhm_arcmin=30.0, root_seed=root_seed, **settings)
 
 
-def build(path, sims, chunk_size=8, **kwargs):
-    return store.build_map_store(path, make_generator(), sims, expect=EXPECT, chunk_size=chunk_size,
-                                 progress=False, **kwargs)
+def planted():
+    return spectra.planted(nside=NSIDE, fwhm_arcmin=30.0, root_seed=3, strength=1.0)
+
+
+def build(path, sims, chunk_size=8, gen=None, observed=None, **kwargs):
+    ensemble = Generated(gen or make_generator(), sims, observed)
+    return pipeline.simulate(ensemble, path, chunk_size=chunk_size, **kwargs)
 
 
 def arrays(path):
     """Every array of a store, read in full."""
-    group = zarr.open_group(path, mode="r")
-    return {name: arr[...] for name, arr in group.arrays()}
+    return {name: arr[...] for name, arr in zarr.open_group(path, mode="r").arrays()}
 
 
 def assert_same_store(a, b):
@@ -41,20 +43,20 @@ def assert_same_store(a, b):
 
 def test_store_layout_and_regeneration(tmp_path):
     path = tmp_path / "maps.zarr"
-    obs = generators.PlantedAnisotropy(generators.toy_spectrum(LMAX), NSIDE, 1.0, root_seed=3)
-    build(path, range(64), observed=(obs.draw(0), obs.attrs()))
-    ds = store.open_map_store(path, EXPECT)
-    assert ds.maps.dims == ("sim", "field", "cells") and ds.maps.dtype == np.float32
+    build(path, range(64), observed=(planted(), 0))
+    ds = xr.open_zarr(path, consolidated=False)
+    assert ds.maps.dims == ("sim", "field", "cell_ids") and ds.maps.dtype == np.float32
     assert ds.maps.data.chunksize == (8, 3, 12 * NSIDE**2)
-    assert ds.cells.attrs == {"grid_name": "healpix", "level": 4, "indexing_scheme": "ring"}
+    assert {k: ds.cell_ids.attrs[k] for k in ("grid_name", "level", "indexing_scheme")} == {
+        "grid_name": "healpix", "level": 4, "indexing_scheme": "ring"}
     assert list(ds.field.values) == ["u", "u_theta", "u_phi"]
     assert ds.attrs["root_seed"] == 11 and "software" in ds.attrs and "created" in ds.attrs
     np.testing.assert_array_equal(ds.sim.values, np.arange(64))
     # sim 37 regenerated alone equals sim 37 of the stored ensemble, bit for bit after float32
-    alone = make_generator().draw(37).astype(np.float32)
-    np.testing.assert_array_equal(ds.maps.sel(sim=37).values, alone)
-    np.testing.assert_array_equal(ds.observed.values, obs.draw(0).astype(np.float32))
+    np.testing.assert_array_equal(ds.maps.sel(sim=37).values, make_generator().draw(37).astype(np.float32))
+    np.testing.assert_array_equal(ds.observed.values, planted().draw(0).astype(np.float32))
     assert ds.observed.attrs["generator"] == "PlantedAnisotropy"
+    assert not list(tmp_path.glob("maps.zarr.*")), "no lock or temporary folder is left beside the store"
 
 
 def test_append_equals_building_at_once(tmp_path):
@@ -63,15 +65,13 @@ def test_append_equals_building_at_once(tmp_path):
     appended = build(tmp_path / "grown.zarr", range(60, 128))
     assert len(first) == 8 and appended == list(range(56, 128, 8))  # the partial chunk is rewritten whole
     assert_same_store(tmp_path / "once.zarr", tmp_path / "grown.zarr")
-    with pytest.raises(store.StoreMismatch, match="gap"):
-        build(tmp_path / "grown.zarr", range(130, 140))
 
 
-def test_kill_while_growing_the_store_is_resumed(tmp_path):
+def test_kill_while_growing_the_store_is_repaired(tmp_path):
     build(tmp_path / "once.zarr", range(24))
     path = tmp_path / "grown.zarr"
     build(path, range(16))
-    store._resize_sims(zarr.open_group(path, mode="r+"), 24)  # grown, the new ids never written
+    zarr.open_array(path / "sim", mode="r+").resize((24,))  # killed while growing: only `sim` grown
     assert build(path, range(24)) == [16]
     assert_same_store(tmp_path / "once.zarr", path)
 
@@ -80,60 +80,45 @@ def test_arbitrary_ids_with_gaps_append_and_resume(tmp_path):
     ids = [0, 1, 2, 4, 7, 8, 9, 12, 13, 20]  # gaps, as FFP10's missing CMB 00970
     path = tmp_path / "gaps.zarr"
     build(path, ids[:6], chunk_size=4)
-    complete = zarr.open_array(path / "complete", mode="r+")
-    complete[4:6] = False  # an interrupted last chunk
+    zarr.open_array(path / "complete", mode="r+")[4:6] = False  # an interrupted last chunk
     assert build(path, ids, chunk_size=4) == [4, 8]  # the unfinished chunk and the new one
-    ds = store.open_map_store(path, EXPECT)
-    np.testing.assert_array_equal(ds.sim.values, ids)
+    ds = MapStore(path)
+    np.testing.assert_array_equal(ds.sims, ids)
     for sim in (4, 9, 20):
-        np.testing.assert_array_equal(ds.maps.sel(sim=sim).values, make_generator().draw(sim).astype(np.float32))
+        np.testing.assert_array_equal(ds.draw_batch([sim])[0], make_generator().draw(sim).astype(np.float32))
     assert build(path, [20, 4, 31], chunk_size=4) == [8]  # only 31 is new: appended at the end
-    assert store.open_map_store(path).sim.values.tolist() == [*ids, 31]
+    assert MapStore(path).sims.tolist() == [*ids, 31]
     with pytest.raises(ValueError, match="unique; repeated: \\[3\\]"):
         build(tmp_path / "dup.zarr", [1, 3, 3])
 
 
-def test_single_writer_store_drops_an_unfinished_last_sim(tmp_path):
-    path = tmp_path / "one.zarr"
-    maps = make_generator().draw_batch([5, 9, 2], dtype=np.float32)
-    group = store.open_sim_writer(path, NSIDE, {"generator": "test"}, expect=EXPECT)
-    assert [store.append_sim(group, s, m) for s, m in zip([5, 9], maps)] == [0, 1]
-    store._resize_sims(group, 3)  # a writer killed after growing the store, before the maps
-    group = store.open_sim_writer(path, NSIDE, {"generator": "test"}, expect=EXPECT)
-    assert group["sim"].shape == (2,)
-    group["sim"].resize((3,))  # killed while growing: `sim` grown, `complete` and `maps` not
-    group = store.open_sim_writer(path, NSIDE, {"generator": "test"}, expect=EXPECT)
-    assert {name: arr.shape[0] for name, arr in group.arrays() if name not in ("cells", "field")} == {
-        "sim": 2, "maps": 2, "complete": 2}
-    store.append_sim(group, 2, maps[2])
-    ds = store.open_map_store(path, EXPECT)
-    assert ds.sim.values.tolist() == [5, 9, 2] and ds.maps.data.chunksize[0] == 1
-    np.testing.assert_array_equal(ds.maps.values, maps)
-    with pytest.raises(store.StoreMismatch, match="generator is 'test' in the store"):
-        store.open_sim_writer(path, NSIDE, {"generator": "other"}, expect=EXPECT)
-    zarr.open_array(path / "complete", mode="r+")[1] = False
-    with pytest.raises(store.StoreMismatch, match="unfinished sims before finished ones"):
-        store.open_sim_writer(path, NSIDE, {"generator": "test"}, expect=EXPECT)
-
-
-@pytest.mark.parametrize("key, value", [("nside", 32), ("lmax", 40), ("fwhm_arcmin", 60.0), ("units", "uK")])
-def test_mismatched_attributes_are_errors(tmp_path, key, value):
+@pytest.mark.parametrize("settings, key", [({"fwhm_arcmin": 60.0}, "model_cl_sha256"),
+                                           ({"pixwin": True}, "model_cl_sha256"),
+                                           ({"root_seed": 12}, "root_seed"),
+                                           ({"spectrum": "planck2018"}, "model_cl_sha256")])
+def test_every_parameter_of_the_maps_is_checked_on_append(tmp_path, settings, key):
+    """Appending maps made with another parameter is refused, whichever the parameter: the
+    check comes from the generator's own attributes (a pixel window changes tr W1 by 13%)."""
     path = tmp_path / "maps.zarr"
     build(path, range(8))
-    want = {**EXPECT, key: value}
-    with pytest.raises(store.StoreMismatch) as err:
-        store.open_map_store(path, want)
-    message = str(err.value)
-    assert str(path) in message and key in message and repr(EXPECT[key]) in message and repr(value) in message
-    with pytest.raises(store.StoreMismatch, match=key):
-        store.build_map_store(path, make_generator(), range(16), expect=want, progress=False)
+    other = spectra.gaussian_si(nside=NSIDE, **{"fwhm_arcmin": 30.0, "root_seed": 11, **settings})
+    with pytest.raises(store.StoreMismatch, match=rf"map store {path}: {key} is .* in the store but the run asks"):
+        build(path, range(16), gen=other)
+    assert zarr.open_group(path)["sim"].shape == (8,), "nothing appended"
 
 
-def test_other_generator_seed_is_an_error(tmp_path):
+def test_lost_observed_map_is_rewritten_and_another_one_refused(tmp_path):
     path = tmp_path / "maps.zarr"
-    build(path, range(8))
-    with pytest.raises(store.StoreMismatch, match="root_seed is 11 in the store but the run asks for 12"):
-        store.build_map_store(path, make_generator(12), range(16), expect=EXPECT, progress=False)
+    build(path, range(8), observed=(planted(), 0))
+    expect = arrays(path)["observed"]
+    for chunk in (path / "observed" / "c").rglob("*"):
+        if chunk.is_file():
+            chunk.unlink()  # the chunk was lost: reads as NaN
+    assert np.isnan(arrays(path)["observed"]).all()
+    build(path, range(8), observed=(planted(), 0))
+    np.testing.assert_array_equal(arrays(path)["observed"], expect)
+    with pytest.raises(store.StoreMismatch, match="another observed map"):
+        build(path, range(8), observed=(planted(), 1))
 
 
 SLOW_BUILD = """
@@ -151,8 +136,8 @@ def slow(sims, **kwargs):
 
 
 gen.draw_batch = slow
-test_store.store.build_map_store({path!r}, gen, range(128), expect=test_store.EXPECT, chunk_size=8,
-                                 num_threads=2, progress=False)
+from ensemble.compute import Executor
+test_store.build({path!r}, range(128), gen=gen, executor=Executor(num_threads=2, progress=False))
 """
 
 
@@ -165,7 +150,20 @@ def test_resume_after_sigkill(tmp_path):
     pending = [lo for lo, _ in store.pending_chunks(complete, 8)]
     # tear an unfinished chunk by hand: a rerun must rewrite it whole
     zarr.open_array(path / "maps", mode="r+")[pending[0]:pending[0] + 3] = 7.0
-    written = build(path, range(128))
+    written = build(path, range(128))  # the killed writer's lock is stale: taken over
     assert sorted(written) == pending  # finished chunks are not recomputed
     build(tmp_path / "once.zarr", range(128))
     assert_same_store(tmp_path / "once.zarr", path)
+
+
+def test_generator_attrs_record_every_parameter():
+    gen = spectra.planted(nside=NSIDE, fwhm_arcmin=30.0, root_seed=3, strength=0.5)
+    attrs = gen.attrs()
+    assert attrs["generator"] == "PlantedAnisotropy" and attrs["anisotropy_strength"] == 0.5
+    assert {"nside", "lmax", "root_seed", "spectrum", "units", "model_cl_sha256"} <= set(attrs)
+    assert generators.build_generator("planted", nside=NSIDE, fwhm_arcmin=30.0, root_seed=3,
+                                      strength=0.5).attrs() == attrs
+    with pytest.raises(ValueError, match=r"generator 'planted': .*strenght.*its parameters: .*strength"):
+        generators.build_generator("planted", nside=NSIDE, strenght=0.5)
+    with pytest.raises(ValueError, match="unknown generator kind 'nope'"):
+        generators.build_generator("nope", nside=NSIDE)

@@ -4,7 +4,7 @@ follow the Planck PR3 layout (``COM_CMB_IQU-toy_*_R3.0*_full.fits``, ``dx12_v3_t
 Registered in ``pyproject.toml`` under ``[project.entry-points."ensemble.sources"]``.
 """
 
-from ensemble.sources import PlanckSource
+from ensemble.planck import PlanckSource
 
 
 class ToyPipelineSource(PlanckSource):

@@ -1,0 +1,51 @@
+"""The project's conventions in one place: map fields, dims, the HEALPix pixel coordinate,
+UNSEEN, provenance keys and JSON-able attribute values. Imports numpy only."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+
+import numpy as np
+
+FIELDS = ("u", "u_theta", "u_phi")
+"""The fields of a prepared map: u, ∂u/∂θ, (1/sinθ) ∂u/∂φ (per radian)."""
+
+PIXEL_DIM = "cell_ids"
+"""The pixel dim (RING pixel ids), named as xdggs expects."""
+
+UNSEEN = -1.6375e30
+"""HEALPix's value of a missing pixel (Planck's ``BAD_DATA``)."""
+
+PROVENANCE_KEYS = ("software", "command", "created", "config_hash")
+"""Attributes that say how and when something was made, not what it holds: never compared."""
+
+
+def default_lmax(nside: int) -> int:
+    """The band limit of a map of resolution ``nside``: 3·nside − 1."""
+    return 3 * int(nside) - 1
+
+
+def cell_attrs(nside: int) -> dict:
+    """xdggs attributes of the pixel coordinate of a RING map of resolution ``nside``."""
+    return {"grid_name": "healpix", "level": int(np.log2(nside)), "indexing_scheme": "ring"}
+
+
+def digest(values: np.ndarray) -> str:
+    """Short sha256 of an array's bytes: the identity of a map or a spectrum."""
+    return hashlib.sha256(np.ascontiguousarray(values).tobytes()).hexdigest()[:16]
+
+
+def jsonable(value):
+    """``value`` as JSON-able Python (numpy scalars and arrays as Python; NaN and inf as None)."""
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value

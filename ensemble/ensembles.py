@@ -1,0 +1,110 @@
+"""Ensembles of prepared maps: one protocol for generators, prepared sources and map stores.
+
+Every step that reads simulations takes an :class:`Ensemble`, so "stream or store" is just
+which ensemble is passed: :class:`Generated` draws seeded simulations on demand,
+:class:`MapStore` reads a map store, and :class:`ensemble.sources.PreparedEnsemble` prepares a
+source's files. Maps are ``(n, 3, npix)`` [u, ∂θu, ∂φu/sinθ], RING.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+import zarr
+
+from . import store
+from .conventions import PROVENANCE_KEYS
+
+
+@runtime_checkable
+class Ensemble(Protocol):
+    """What a step needs of an ensemble: its resolution, its simulation ids, the attrs that
+    describe (and so must identify) its maps, the maps of any ids, and the observed map."""
+
+    nside: int
+    sims: np.ndarray
+
+    def attrs(self) -> dict: ...
+
+    def draw_batch(self, ids, dtype=np.float64) -> np.ndarray: ...
+
+    def observed(self) -> tuple[np.ndarray, dict] | None: ...
+
+
+class Generated:
+    """Simulations ``sims`` of a seeded generator (a :class:`~ensemble.generators.MapGenerator`),
+    and optionally simulation ``observed[1]`` of the generator ``observed[0]`` as the observed
+    map; ``describe``: attrs recorded beside the generator's (e.g. the beam FWHM)."""
+
+    def __init__(self, generator, sims, observed: tuple[object, int] | None = None, describe: dict | None = None):
+        self.generator = generator
+        self.nside = int(generator.nside)
+        self.sims = store.sim_ids(sims)
+        self._observed = observed
+        self.describe = dict(describe or {})
+
+    def attrs(self) -> dict:
+        return {**self.generator.attrs(), **self.describe}
+
+    def draw_batch(self, ids, dtype=np.float64) -> np.ndarray:
+        return self.generator.draw_batch(ids, dtype=dtype)
+
+    def observed(self) -> tuple[np.ndarray, dict] | None:
+        if self._observed is None:
+            return None
+        gen, sim = self._observed
+        return gen.draw(sim), {**gen.attrs(), "observed_sim": int(sim)}
+
+
+class MapStore:
+    """The map store at ``path`` as an ensemble of its complete simulations (float32 maps).
+
+    Sims recorded as failed (``failed_sims``: unreadable files, ids the source does not offer)
+    are left out; any other sim not yet written is an error naming the store."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+        if not (self.path / "zarr.json").exists():
+            raise FileNotFoundError(f"map store {self.path}: not found (run `ensemble simulate` or `ensemble ingest` first)")
+        group = zarr.open_group(self.path, mode="r")
+        if "maps" not in group:
+            raise ValueError(f"{self.path} is not a map store (no 'maps' array)")
+        self._attrs = dict(group.attrs)
+        n = min(group["sim"].shape[0], group["complete"].shape[0])
+        ids, complete = group["sim"][:n], group["complete"][:n]
+        failed = {int(k) for k in self._attrs.get("failed_sims", {})}
+        missing = ids[~complete & ~np.isin(ids, list(failed))]
+        if missing.size:
+            raise ValueError(f"map store {self.path}: {missing.size} sims are not written (first: "
+                             f"{missing[:5].tolist()}); rerun the command that builds it to complete it")
+        self.positions = np.flatnonzero(complete)
+        self.sims = ids[self.positions]
+        self.failed = sorted(failed & set(ids.tolist()))
+        self.nside = int(self._attrs["nside"])
+
+    def attrs(self) -> dict:
+        return {k: v for k, v in self._attrs.items()
+                if k not in (*PROVENANCE_KEYS, "chunk_size", "failed_sims", "notes")}
+
+    def draw_batch(self, ids, dtype=np.float32) -> np.ndarray:
+        """Maps of ``ids`` ``(n, 3, npix)`` as stored (float32), in ``dtype``."""
+        pos = self._positions(np.asarray(ids, dtype=np.int64))
+        maps = zarr.open_array(self.path / "maps", mode="r")
+        if pos.size and np.array_equal(pos, np.arange(pos[0], pos[0] + pos.size)):
+            out = maps[int(pos[0]):int(pos[-1]) + 1]
+        else:
+            out = maps.get_orthogonal_selection((pos,))
+        return out.astype(dtype, copy=False)
+
+    def _positions(self, ids: np.ndarray) -> np.ndarray:
+        order = np.argsort(self.sims)
+        at = np.searchsorted(self.sims, ids, sorter=order)
+        found = order[np.minimum(at, order.size - 1)]
+        if not np.array_equal(self.sims[found], ids):
+            raise KeyError(f"map store {self.path}: no sim {ids[self.sims[found] != ids][:5].tolist()}")
+        return self.positions[found]
+
+    def observed(self) -> tuple[np.ndarray, dict] | None:
+        return store.observed_map(self.path)

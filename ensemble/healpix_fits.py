@@ -1,0 +1,409 @@
+"""HEALPix maps in FITS binary tables (one pixel per row): reading, checking and writing.
+
+Everything read is full-sky, RING ordered, float64 and, where converted, in μK. The header is
+trusted and checked:
+
+* ``ORDERING`` must be exactly ``'NESTED'`` or ``'RING'`` (anything else, including ``'NEST'``
+  or a missing key, is an error); NESTED maps are reordered to RING. The header cannot tell a
+  wrong ORDERING, the map can: :func:`ordering_ratios` measures how smooth the first column is
+  in either order, and a map clearly smoother in the other order than in the header's is noted.
+* ``NSIDE`` (if present) must match the number of pixels; ``PIXTYPE`` must be ``'HEALPIX'`` and
+  ``INDXSCHM`` ``'IMPLICIT'`` if present; ``FIRSTPIX``/``LASTPIX`` must span the full sky.
+* ``TUNITn``: ``K_CMB`` (×1e6) or ``uK_CMB``/``μK``; anything else is an error; a missing unit
+  is an error unless the caller passes ``assume_units``.
+* Columns are selected by name (case-insensitive); only when *none* of the wanted names is in
+  the table are they taken by position (recorded in ``attrs["columns"]``). A table that holds
+  some of the names but not all is an error.
+* UNSEEN (|x| ≥ 1e30, which covers ``BAD_DATA``), NaN and inf pixels are an error that gives
+  their count, unless ``allow_unseen``: then they are set to 0 and returned in ``bad``.
+* A file that cannot be parsed (truncated, not FITS, no HEALPix table) raises
+  :class:`FitsFormatError` naming the file and what was expected.
+
+Every assumption a reader makes (columns by position, an assumed unit, a doubtful ORDERING)
+is a line naming the file in ``attrs["notes"]`` (:func:`add_note`), so that it survives reads
+in worker threads or processes, where a warning would be lost.
+"""
+
+from __future__ import annotations
+
+import re
+import warnings
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import ducc0
+import numpy as np
+
+from . import sphere
+from .conventions import UNSEEN
+from .kernels import count_invalid
+from .validation import bad_pixels
+
+__all__ = ["FitsFormatError", "FitsFormatWarning", "HealpixMaps", "BinaryMask", "add_note", "unit_factor", "open_fits",
+           "read_healpix", "healpix_nside", "read_mask", "ordering_ratios", "write_healpix_table"]
+
+# Accepted TUNITn values (upper-cased, μ/µ spelled U) → factor to μK_CMB.
+_UNITS = {"K_CMB": 1e6, "KCMB": 1e6, "K": 1e6, "UK_CMB": 1.0, "UKCMB": 1.0, "UK": 1.0}
+
+ORDERINGS = {"RING": "RING", "NESTED": "NEST"}
+"""The values of the ORDERING keyword and ducc0's names of the schemes."""
+
+ORDERING_SAMPLE = 20_000
+"""Pixels sampled by :func:`ordering_ratios`."""
+
+ORDERING_CONTRAST = 0.75
+"""The header's ORDERING is doubted when the other ordering's :func:`ordering_ratios` ratio is
+below 0.75 times its own. A map whose pixels differ more the farther apart they are (smooth
+fields, masks) has the lower ratio in its own ordering (look-alike skies and masks, Nside
+16–2048: 0.003–0.9, against 0.2–1 read in the wrong ordering, which is below 1 for maps smooth
+over several pixels). A map without structure at the pixel scale (white noise, a
+noise-dominated Q) gives ≈ 1 for both and is never noted."""
+
+
+class FitsFormatError(ValueError):
+    """A FITS file that does not have the layout a reader expects (the message names it)."""
+
+
+class FitsFormatWarning(UserWarning):
+    """A reader made an assumption or doubts a header (the message names the file)."""
+
+
+def add_note(attrs: dict, message: str, category: type[Warning] | None = None) -> None:
+    """Record ``message`` (an assumption or doubt, naming the file) in ``attrs["notes"]``, and
+    warn with ``category`` if given."""
+    attrs.setdefault("notes", []).append(message)
+    if category is not None:
+        warnings.warn(message, category, stacklevel=3)
+
+
+def unit_factor(unit: str, where: str) -> float:
+    """Factor from ``unit`` (a TUNITn value) to μK_CMB; FitsFormatError naming ``where`` if unknown."""
+    key = unit.strip().upper().replace("\u039c", "U")  # μ and µ upper-case to Greek capital mu
+    key = key[1:] if key.startswith("MUK") else key
+    if key not in _UNITS:
+        raise FitsFormatError(f"{where}: unknown unit {unit!r} (expected K_CMB, uK_CMB or μK)")
+    return _UNITS[key]
+
+
+@contextmanager
+def open_fits(path):
+    """The HDU list of ``path`` (memory-mapped); truncated or unreadable files → FitsFormatError."""
+    from astropy.io import fits
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            hdul = fits.open(path, memmap=True, lazy_load_hdus=False)
+        except Exception as exc:  # noqa: BLE001 - re-raised naming the file
+            raise FitsFormatError(f"{path}: not a readable FITS file ({type(exc).__name__}: {exc})") from exc
+    problems = [str(w.message) for w in caught if re.search(r"truncat|corrupt|Header size", str(w.message))]
+    try:
+        if problems:
+            raise FitsFormatError(f"{path}: truncated or corrupted FITS file ({problems[0]})")
+        yield hdul
+    finally:
+        hdul.close()
+
+
+def _read_column(path, table, i: int, block_bytes: int = 1 << 24) -> np.ndarray:
+    """Column ``i`` of a binary table HDU as a native 1-D array, read from the file in row
+    blocks (memory: the column plus one block, not the whole table as a memory map would)."""
+    col = table.columns[i]
+    fmt, offset = table.columns.dtype.fields[col.name][:2]
+    if col.bscale not in (None, 1) or col.bzero not in (None, 0) or fmt.kind != "f":
+        raw = table.data.field(i)
+        return np.asarray(raw, dtype=raw.dtype.newbyteorder("=")).ravel()
+    row_bytes, nrows = int(table.header["NAXIS1"]), int(table.header["NAXIS2"])
+    disk = np.dtype({"names": ["v"], "formats": [fmt.newbyteorder(">")], "offsets": [offset], "itemsize": row_bytes})
+    out = np.empty((nrows, *fmt.shape), dtype=fmt.base.newbyteorder("="))
+    step = max(1, block_bytes // row_bytes)
+    with open(path, "rb") as f:
+        f.seek(table._data_offset)
+        for lo in range(0, nrows, step):
+            n = min(step, nrows - lo)
+            buf = f.read(n * row_bytes)
+            if len(buf) < n * row_bytes:
+                raise EOFError(f"file ends at row {lo + len(buf) // row_bytes} of {nrows}")
+            out[lo:lo + n] = np.frombuffer(buf, dtype=disk, count=n)["v"]
+    return out.ravel()
+
+
+def _keyword(hdul, hdu: int, key: str):
+    """A header keyword from the table HDU, else from the primary header (None if absent)."""
+    for h in (hdul[hdu].header, hdul[0].header):
+        if key in h:
+            return h[key]
+    return None
+
+
+def _table_index(hdul, path, hdu) -> int:
+    """Index of the HEALPix binary table: ``hdu`` if given, else the first with PIXTYPE/ORDERING."""
+    from astropy.io import fits
+
+    if hdu is not None:
+        if not 0 <= hdu < len(hdul) or not isinstance(hdul[hdu], fits.BinTableHDU):
+            raise FitsFormatError(f"{path}: HDU {hdu} is not a binary table ({len(hdul)} HDUs)")
+        return hdu
+    for i, h in enumerate(hdul):
+        if isinstance(h, fits.BinTableHDU) and ("ORDERING" in h.header or "PIXTYPE" in h.header):
+            return i
+    raise FitsFormatError(f"{path}: no HEALPix binary table (expected an HDU with PIXTYPE='HEALPIX' and ORDERING)")
+
+
+@dataclass
+class HealpixMaps:
+    """Columns of one HEALPix table: ``maps`` ``(ncol, npix)`` float64 RING (μK if converted),
+    ``bad`` (npix,) bool of the pixels that were UNSEEN (None if there were none), ``attrs``
+    (what was read and how, with ``notes``), ``keywords``: the header values asked for."""
+
+    maps: np.ndarray
+    nside: int
+    bad: np.ndarray | None
+    attrs: dict
+    keywords: dict = field(default_factory=dict)
+
+
+def _select_columns(names: list[str], wanted, where: str) -> tuple[list[int], str]:
+    """Column indices of ``wanted`` (a list of (accepted names, position)); see module doc."""
+    upper = [n.upper() for n in names]
+    found = [next((upper.index(n) for n in alts if n in upper), None) for alts, _ in wanted]
+    if all(i is not None for i in found):
+        return found, "name"
+    if any(i is not None for i in found):
+        missing = [alts[0] for (alts, _), i in zip(wanted, found) if i is None]
+        raise FitsFormatError(f"{where}: missing column {missing[0]} (columns: {names}; "
+                              f"expected one of {[a for a, _ in wanted]})")
+    known = {n for alts, _ in wanted for n in alts}
+    for (alts, pos) in wanted:
+        if pos >= len(names):
+            named = f"no column named {alts[0]} and " if alts else ""
+            raise FitsFormatError(f"{where}: {named}only {len(names)} columns (expected "
+                                  f"{alts[0] if alts else 'a column'} at position {pos}); columns: {names}")
+        if upper[pos] in known and upper[pos] not in alts:
+            raise FitsFormatError(f"{where}: column {pos} is {names[pos]}, expected {alts[0]}")
+    return [pos for _, pos in wanted], "position"
+
+
+def ordering_ratios(values: np.ndarray, nsample: int = ORDERING_SAMPLE) -> dict[str, float]:
+    """How smooth a map's rows ``(npix,)`` are when read as RING and as NESTED.
+
+    For each ordering, r = std(x_p − x_q) / (√2 std x) over the diagonal neighbours q of
+    ``nsample`` pixels p in that ordering (neighbours in the next ring), keeping only the
+    pairs that the *other* ordering puts more than 4 pixels apart (rows close in the file are
+    close in both orderings and cannot tell them apart). A map that is smooth at the pixel
+    scale gives r ≪ 1 in its own ordering and ≈ 1 in the other; a map without structure at
+    the pixel scale (white noise) gives ≈ 1 in both. Returns ``{"RING": r, "NESTED": r}``
+    (NaN for a constant map).
+    """
+    x = np.asarray(values)
+    npix = x.size
+    nside = sphere.npix_to_nside(npix)
+    rows = np.arange(npix) if npix <= nsample else np.random.default_rng(0).integers(0, npix, nsample)
+    bases = {name: ducc0.healpix.Healpix_Base(nside, scheme) for name, scheme in ORDERINGS.items()}
+    far = np.cos(4 * np.sqrt(4 * np.pi / npix))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = np.sqrt(2) * np.std(x[rows], dtype=np.float64)
+        out = {}
+        for name, other in zip(ORDERINGS, reversed(ORDERINGS)):
+            q = bases[name].neighbors(rows)[:, ::2].ravel()
+            p = np.repeat(rows, 4)
+            keep = np.einsum("ij,ij->i", bases[other].pix2vec(p), bases[other].pix2vec(q)) < far
+            diff = x[p[keep]].astype(np.float64) - x[q[keep]]
+            out[name] = float(np.std(diff) / scale)
+    return out
+
+
+def _check_ordering(column: np.ndarray, ordering: str, where: str, attrs: dict) -> None:
+    """Record the :func:`ordering_ratios` of ``column`` (the rows as in the file) in
+    ``attrs["ordering_check"]`` and note a header ORDERING that the map contradicts."""
+    ratios = ordering_ratios(column)
+    other = next(o for o in ORDERINGS if o != ordering)
+    claimed, alternative = ratios[ordering], ratios[other]
+    attrs["ordering_check"] = {"r_claimed": None if np.isnan(claimed) else round(claimed, 4),
+                               "r_other": None if np.isnan(alternative) else round(alternative, 4)}
+    if alternative < ORDERING_CONTRAST * claimed:
+        add_note(attrs, f"{where}: header ORDERING = {ordering!r}, but column {attrs['columns'][0]} is "
+                        f"smoother read as {other} (neighbour ratio r = {alternative:.2f}) than as {ordering} "
+                        f"(r = {claimed:.2f}; r ≈ 1: no structure at the pixel scale): the file is probably {other}; "
+                        f"fix its ORDERING keyword (e.g. astropy.io.fits.setval(file, 'ORDERING', value={other!r}, ext={attrs['hdu']}))",
+                 FitsFormatWarning)
+
+
+def read_healpix(path, wanted, *, hdu: int | None = None, convert_units: bool = True,
+                 assume_units: str | None = None, allow_unseen: bool = False,
+                 expect_nside: int | None = None, keywords=()) -> HealpixMaps:
+    """Read columns of a HEALPix binary table as RING maps.
+
+    wanted: list of ``(accepted names, fallback position)``; hdu: table index (default: the first
+    HEALPix table); convert_units: scale to μK by TUNITn (False for masks); assume_units: unit
+    to use where TUNITn is missing; expect_nside: error if the file's Nside differs; keywords:
+    header keywords returned in ``keywords`` (from the table, else the primary header; None if absent).
+    """
+    with open_fits(path) as hdul:
+        hdu = _table_index(hdul, path, hdu)
+        table = hdul[hdu]
+        where = f"{path} HDU {hdu}"
+        names = list(table.columns.names)
+        idx, how = _select_columns(names, wanted, where)
+        attrs = {"file": str(path), "hdu": hdu, "columns": [names[i] for i in idx], "columns_by": how, "notes": []}
+        if how == "position" and any(alts for alts, _ in wanted):
+            add_note(attrs, f"{where}: no column named {'/'.join(alts[0] for alts, _ in wanted)}; took columns "
+                            f"{[pos for _, pos in wanted]} ({', '.join(attrs['columns'])}) by position")
+        ordering = _keyword(hdul, hdu, "ORDERING")
+        if ordering is None or str(ordering).strip() not in ORDERINGS:
+            raise FitsFormatError(f"{where}: keyword ORDERING = {ordering!r}, expected exactly 'NESTED' or 'RING'")
+        ordering = str(ordering).strip()
+        for key, ok in (("PIXTYPE", "HEALPIX"), ("INDXSCHM", "IMPLICIT")):
+            value = _keyword(hdul, hdu, key)
+            if value is not None and str(value).strip().upper() != ok:
+                raise FitsFormatError(f"{where}: keyword {key} = {value!r}, expected {ok!r} (full-sky HEALPix map)")
+
+        def column(i):  # in the file's precision, native byte order
+            try:
+                return _read_column(path, table, i)
+            except Exception as exc:  # noqa: BLE001
+                raise FitsFormatError(f"{where}: cannot read column {names[i]} "
+                                      f"({type(exc).__name__}: {exc}); truncated file?") from exc
+
+        first_col = column(idx[0])
+        npix = first_col.size
+        nside_key = _keyword(hdul, hdu, "NSIDE")
+        try:
+            nside = sphere.npix_to_nside(npix)
+        except ValueError:
+            raise FitsFormatError(f"{where}: column {names[idx[0]]} has {npix} pixels, not 12·Nside² "
+                                  f"(header NSIDE = {nside_key})") from None
+        if nside_key is not None and int(nside_key) != nside:
+            raise FitsFormatError(f"{where}: header NSIDE = {nside_key} but the columns hold {npix} pixels (Nside {nside})")
+        if expect_nside is not None and nside != int(expect_nside):
+            raise FitsFormatError(f"{where}: Nside {nside}, expected {expect_nside}")
+        first, last = _keyword(hdul, hdu, "FIRSTPIX"), _keyword(hdul, hdu, "LASTPIX")
+        if (first is not None and int(first) != 0) or (last is not None and int(last) != npix - 1):
+            raise FitsFormatError(f"{where}: FIRSTPIX/LASTPIX = {first}/{last}, expected 0/{npix - 1} (full sky)")
+        factors, units = [], []
+        for i in idx:
+            unit = table.columns[i].unit
+            if not unit and assume_units and convert_units:
+                add_note(attrs, f"{where}: column {names[i]} has no unit (TUNIT{i + 1}); assumed {assume_units}")
+            unit = unit or assume_units
+            if convert_units and not unit:
+                raise FitsFormatError(f"{where}: column {names[i]} has no unit (TUNIT{i + 1}); expected K_CMB or uK_CMB")
+            factors.append(unit_factor(unit, f"{where} column {names[i]} (TUNIT{i + 1})") if convert_units else 1.0)
+            units.append(unit)
+        found = {key: _keyword(hdul, hdu, key) for key in keywords}
+        # one column at a time: peak memory is the output plus one column
+        maps = np.empty((len(idx), npix))
+        bad_any = np.zeros(npix, bool)
+        for k, i in enumerate(idx):
+            col = first_col if k == 0 else column(i)
+            if count_invalid(col):  # UNSEEN = BAD_DATA = -1.6375e30, NaN, inf
+                bad = bad_pixels(col)
+                if not allow_unseen:
+                    raise FitsFormatError(f"{where}: {int(bad.sum())} UNSEEN/NaN pixel(s) in column {names[i]} "
+                                          f"(UNSEEN = {UNSEEN:g}); pass allow_unseen=True to mask them")
+                col[bad] = 0.0
+                bad_any |= bad
+            if k == 0:
+                _check_ordering(col, ordering, where, attrs)
+            if ordering == "NESTED":
+                sphere.nest_to_ring(col, out=maps[k], scale=factors[k])
+            else:
+                np.multiply(col, factors[k], out=maps[k], dtype=np.float64)
+            del col
+        first_col = None
+    if ordering == "NESTED":
+        bad_any = sphere.nest_to_ring(bad_any)
+    attrs.update({"ordering_in": ordering, "nside_in": nside, "units_in": units,
+                  "units": "uK_CMB" if convert_units else (units[0] or ""), "n_unseen": int(bad_any.sum())})
+    return HealpixMaps(maps, nside, bad_any if bad_any.any() else None, attrs, found)
+
+
+def healpix_nside(path, hdu: int | None = None) -> int:
+    """Nside of the HEALPix table in ``path`` from its header (NSIDE, else the row count)."""
+    with open_fits(path) as hdul:
+        hdu = _table_index(hdul, path, hdu)
+        nside = _keyword(hdul, hdu, "NSIDE")
+        if nside is None:
+            header = hdul[hdu].header
+            nside = sphere.npix_to_nside(int(header["NAXIS2"]) * int(re.match(r"\d*", header["TFORM1"]).group() or 1))
+        return int(nside)
+
+
+@dataclass(frozen=True)
+class BinaryMask:
+    """A mask downgraded by averaging (``values``, RING) and thresholded: ``mask = values ≥ threshold``."""
+
+    mask: np.ndarray
+    values: np.ndarray
+    threshold: float
+    nside_in: int
+    file: str
+
+    @property
+    def nside(self) -> int:
+        return sphere.npix_to_nside(self.mask.size)
+
+    @property
+    def fsky(self) -> float:
+        return float(self.mask.mean())
+
+    def attrs(self) -> dict:
+        return {"mask_file": self.file, "mask_nside_in": self.nside_in, "mask_threshold": self.threshold,
+                "mask_fsky": self.fsky, "mask_fsky_in": float(self.values.mean())}
+
+
+def read_mask(path, *, nside_out: int | None = None, threshold: float = 0.5, column: int = 0,
+              hdu: int | None = None) -> BinaryMask:
+    """A mask file (column ``column``, ordering from the header) downgraded to ``nside_out``
+    (default: its own) by averaging and thresholded at ``threshold`` (pixels with mean ≥ threshold
+    are kept; the default 0.5 keeps f_sky close to the input's)."""
+    read = read_healpix(path, [((), column)], hdu=hdu, convert_units=False)
+    values = read.maps[0]
+    nside_out = nside_out or read.nside
+    if nside_out != read.nside:
+        try:
+            values = sphere.downgrade_mask(sphere.ring_to_nest(values), nside_out, "NESTED")
+        except ValueError as exc:
+            raise FitsFormatError(f"{path}: {exc}") from None
+    return BinaryMask(values >= threshold, values, float(threshold), read.nside, str(path))
+
+
+def write_healpix_table(path, columns: dict, *, ordering: str = "NESTED", units="K_CMB", extname: str = "xtension",
+                        coordsys: str | None = "GALACTIC", polcconv: str | None = "COSMO", header: dict | None = None,
+                        hdus=(), dtype=np.float32) -> Path:
+    """Write RING maps ``{name: (npix,)}`` as a HEALPix binary table (one pixel per row) after
+    an empty primary HDU, with the keywords HEALPix writes (PIXTYPE, ORDERING, INDXSCHM, NSIDE,
+    COORDSYS, POLCCONV, FIRSTPIX, LASTPIX, BAD_DATA).
+
+    ordering: the ORDERING keyword; the data are reordered to NESTED when it is ``'NESTED'`` and
+    written as given otherwise. units: one TUNIT for all columns, a list, or None (no TUNIT).
+    coordsys, polcconv: None omits the keyword. header: extra/overriding keywords (None values
+    delete). hdus: further HDUs written after the table.
+    """
+    from astropy.io import fits
+
+    names = list(columns)
+    data = np.stack([np.asarray(columns[n], dtype=np.float64) for n in names])
+    npix = data.shape[-1]
+    if ordering == "NESTED":
+        data = sphere.ring_to_nest(data)
+    units = [units] * len(names) if units is None or isinstance(units, str) else list(units)
+    cols = [fits.Column(name=n, format="E" if np.dtype(dtype) == np.float32 else "D", unit=unit,
+                        array=data[k].astype(dtype)) for k, (n, unit) in enumerate(zip(names, units))]
+    table = fits.BinTableHDU.from_columns(cols, name=extname)
+    keys = {"PIXTYPE": "HEALPIX", "ORDERING": ordering, "INDXSCHM": "IMPLICIT",
+            "NSIDE": sphere.npix_to_nside(npix), "COORDSYS": coordsys, "POLCCONV": polcconv,
+            "FIRSTPIX": 0, "LASTPIX": npix - 1, "BAD_DATA": UNSEEN, **(header or {})}
+    for key, value in keys.items():
+        if value is not None:
+            table.header[key] = value
+        elif key in table.header:
+            del table.header[key]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fits.HDUList([fits.PrimaryHDU(), table, *hdus]).writeto(path, overwrite=True)
+    return path

@@ -1,0 +1,371 @@
+"""The Planck PR3 products and FFP10 simulations (layouts in /work/shared/PLANCK_FORMATS.md):
+file names, column names, POLCCONV, beams, and the sources of the four pipelines.
+
+Everything read is a :class:`StokesMaps`: full-sky Q, U (and I), RING, float64, μK_CMB, in the
+COSMO convention. The tables are read by :func:`ensemble.healpix_fits.read_healpix` (ORDERING,
+NSIDE, units and UNSEEN checks); on top of it:
+
+* ``POLCCONV``: ``'COSMO'`` is kept, ``'IAU'`` flips the sign of U; a missing key is taken as
+  COSMO (Planck's and healpy's convention), recorded as ``"COSMO (assumed)"`` and in
+  ``attrs["notes"]``; any other value is an error.
+* Component-separated maps carry their beam transfer function in a further HDU with
+  ``INT_BEAM``/``POL_BEAM`` columns (found by its columns, not its name); it is taken to exclude
+  the pixel window (unconfirmed for the real files; the preparation divides by the pixel window
+  separately unless told otherwise).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+
+from . import sphere
+from .beams import gaussian_beam
+from .healpix_fits import (FitsFormatError, FitsFormatWarning, add_note, healpix_nside, open_fits,
+                           read_healpix, write_healpix_table)
+from .sources import Source
+
+__all__ = [
+    "KINDS", "PIPELINES", "COMP_MAP_COLUMNS", "CMB_PATTERN", "NOISE_PATTERN", "MASK_NAME", "DUST_NAME",
+    "PlanckFormatWarning", "StokesMaps", "BeamTransfer", "component_map_name", "read_qu", "read_component_map",
+    "read_beam", "sum_simulation", "FFP10Simulations", "write_component_map", "PlanckSource", "SmicaSource",
+    "NilcSource", "SevemSource", "CommanderSource",
+]
+
+KINDS = ("cmb+noise", "cmb", "noise")
+"""The kinds of FFP10 simulation: CMB k + noise k (the paper's pairing), CMB only, noise only.
+A kind with ``+`` is the sum of the kinds it names."""
+
+PIPELINES = ("smica", "nilc", "sevem", "commander")
+
+Q_NAMES = ("Q_STOKES", "Q_POLARISATION", "Q_POLARIZATION", "Q")
+U_NAMES = ("U_STOKES", "U_POLARISATION", "U_POLARIZATION", "U")
+I_NAMES = ("I_STOKES", "TEMPERATURE", "I", "T")
+COMP_MAP_COLUMNS = ("I_STOKES", "Q_STOKES", "U_STOKES", "TMASK", "PMASK",
+                    "I_STOKES_INP", "Q_STOKES_INP", "U_STOKES_INP", "TMASKINP", "PMASKINP")
+"""The columns of the ``COMP-MAP`` table of a full-mission component-separated map (splits:
+the first three)."""
+
+COMPONENT_MAP = "COM_CMB_IQU-{pipeline}_{nside}_{release}_{split}.fits"
+CMB_PATTERN = "dx12_v3_{method}_cmb_mc_{k:05d}_raw.fits"
+NOISE_PATTERN = "dx12_v3_{method}_noise_mc_{k:05d}_raw.fits"
+MASK_NAME = "COM_Mask_CMB-common-Mask-Pol_{nside:04d}_R3.00.fits"
+DUST_NAME = "COM_SimMap_thermaldust-ffp10-skyinbands-353_{nside:04d}_R3.00_full.fits"
+
+
+class PlanckFormatWarning(FitsFormatWarning):
+    """A Planck header value was missing and a documented default was assumed."""
+
+
+def component_map_name(pipeline: str, nside: int, split: str = "full", release: str = "R3.00") -> str:
+    """The file name of a component-separated map, e.g. ``COM_CMB_IQU-smica_2048_R3.00_full.fits``."""
+    return COMPONENT_MAP.format(pipeline=pipeline, nside=f"{nside:04d}", release=release, split=split)
+
+
+def kind_parts(kind: str) -> tuple[str, ...]:
+    """The kinds a simulation kind sums (``"cmb+noise"`` → ``("cmb", "noise")``)."""
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    return tuple(kind.split("+"))
+
+
+@dataclass
+class StokesMaps:
+    """Q, U (and I) ``(npix,)`` float64 μK_CMB RING COSMO; ``beam``: polarization b_l or None;
+    ``bad``: pixels that were UNSEEN (set to 0) or None; ``attrs``: what was read and how, with
+    ``notes`` (list of str: the readers' assumptions and doubts, each naming its file)."""
+
+    q: np.ndarray
+    u: np.ndarray
+    nside: int
+    i: np.ndarray | None = None
+    beam: np.ndarray | None = None
+    bad: np.ndarray | None = None
+    attrs: dict = field(default_factory=dict)
+
+
+def _polcconv(value: str | None, where: str, attrs: dict) -> float:
+    """The sign applied to U for the POLCCONV ``value``; records ``attrs["polcconv"]``."""
+    if value is None:
+        attrs["polcconv"] = "COSMO (assumed)"
+        add_note(attrs, f"{where}: no POLCCONV keyword; assumed COSMO", PlanckFormatWarning)
+        return 1.0
+    if value == "COSMO":
+        attrs["polcconv"] = "COSMO"
+        return 1.0
+    if value == "IAU":
+        attrs["polcconv"] = "IAU (U flipped to COSMO)"
+        return -1.0
+    raise FitsFormatError(f"{where}: keyword POLCCONV = {value!r}, expected 'COSMO' or 'IAU'")
+
+
+def read_qu(path, *, intensity: bool = False, hdu: int | None = None, allow_unseen: bool = False,
+            assume_units: str | None = None, expect_nside: int | None = None) -> StokesMaps:
+    """Q, U (and I if ``intensity``) of a HEALPix map file: by name (``Q_STOKES``,
+    ``Q_POLARISATION``, …) else at positions 1, 2 (I at 0). No beam (see :func:`read_component_map`)."""
+    wanted = ([(I_NAMES, 0)] if intensity else []) + [(Q_NAMES, 1), (U_NAMES, 2)]
+    read = read_healpix(path, wanted, hdu=hdu, allow_unseen=allow_unseen, assume_units=assume_units,
+                        expect_nside=expect_nside, keywords=("POLCCONV",))
+    polcconv = read.keywords["POLCCONV"]
+    read.attrs["polcconv_in"] = None if polcconv is None else str(polcconv).strip()
+    read.maps[-1] *= _polcconv(read.attrs["polcconv_in"], f"{path} HDU {read.attrs['hdu']}", read.attrs)
+    return StokesMaps(read.maps[-2], read.maps[-1], read.nside, i=read.maps[0] if intensity else None,
+                      bad=read.bad, attrs=read.attrs)
+
+
+@dataclass(frozen=True)
+class BeamTransfer:
+    """Beam transfer functions ``(lmax+1,)`` of a component-separated map (from ``file``/HDU)."""
+
+    int_beam: np.ndarray
+    pol_beam: np.ndarray
+    source: str
+
+
+def read_beam(path) -> BeamTransfer | None:
+    """The HDU with INT_BEAM and POL_BEAM columns (any extension name), or None if there is none."""
+    from astropy.io import fits
+
+    with open_fits(path) as hdul:
+        for i, h in enumerate(hdul):
+            if not isinstance(h, fits.BinTableHDU):
+                continue
+            upper = [n.upper() for n in h.columns.names]
+            if "INT_BEAM" in upper and "POL_BEAM" in upper:
+                try:
+                    bt = np.array(h.data.field(upper.index("INT_BEAM")), dtype=np.float64).ravel()
+                    bp = np.array(h.data.field(upper.index("POL_BEAM")), dtype=np.float64).ravel()
+                except Exception as exc:  # noqa: BLE001
+                    raise FitsFormatError(f"{path} HDU {i}: cannot read INT_BEAM/POL_BEAM ({exc})") from exc
+                return BeamTransfer(bt, bp, f"{path} HDU {i} ({h.name})")
+    return None
+
+
+def _gaussian(fwhm_arcmin: float, nside: int) -> np.ndarray:
+    """The spin-2 Gaussian b_l ``(4·nside + 1,)`` that replaces a file's beam."""
+    return gaussian_beam(float(fwhm_arcmin), 4 * nside, spin=2)
+
+
+def _gaussian_name(fwhm_arcmin: float) -> str:
+    return f"gaussian fwhm={float(fwhm_arcmin):g} arcmin (spin 2)"
+
+
+def read_component_map(path, *, fwhm_arcmin: float | None = None, intensity: bool = False,
+                       allow_unseen: bool = False, expect_nside: int | None = None) -> StokesMaps:
+    """A component-separated map (SMICA, NILC, SEVEM, Commander; full or split) with its beam.
+
+    beam: the ``POL_BEAM`` column of the beam HDU, or, if ``fwhm_arcmin`` is given, the spin-2
+    Gaussian of that FWHM up to l = 4·Nside (which then overrides the file's beam).
+    """
+    maps = read_qu(path, intensity=intensity, allow_unseen=allow_unseen, expect_nside=expect_nside)
+    if fwhm_arcmin is not None:
+        maps.beam, maps.attrs["beam"] = _gaussian(fwhm_arcmin, maps.nside), _gaussian_name(fwhm_arcmin)
+        return maps
+    beam = read_beam(path)
+    if beam is None:
+        raise FitsFormatError(f"{path}: no beam HDU (a table with INT_BEAM and POL_BEAM columns); "
+                              "pass fwhm_arcmin to use a Gaussian beam")
+    maps.beam = beam.pol_beam
+    maps.attrs["beam"] = f"POL_BEAM of {beam.source}"
+    return maps
+
+
+def sum_simulation(parts: list[StokesMaps]) -> StokesMaps:
+    """The sum of the Q, U of one simulation's parts (e.g. CMB k and noise k), each with attrs
+    ``files`` and ``sim``; UNSEEN pixels of any part are UNSEEN in the sum; the parts' notes
+    are concatenated."""
+    sim = parts[0].attrs["sim"]
+    files = [f for m in parts for f in m.attrs["files"]]
+    if len({m.nside for m in parts}) > 1:
+        raise FitsFormatError(f"simulation {sim}: Nside differs between {files} ({[m.nside for m in parts]})")
+    bad = [m.bad for m in parts if m.bad is not None]
+
+    def total(maps):  # one new array, no temporaries
+        out = np.array(maps[0], dtype=np.float64)
+        for m in maps[1:]:
+            out += m
+        return out
+
+    attrs = {"files": files, "sim": sim, "notes": [n for m in parts for n in m.attrs.get("notes", [])]}
+    return StokesMaps(total([m.q for m in parts]), total([m.u for m in parts]), parts[0].nside,
+                      bad=np.logical_or.reduce(bad) if bad else None, attrs=attrs)
+
+
+def _indices(directory: Path, pattern: str, method: str) -> dict[int, Path]:
+    prefix, suffix = (part.format(method=method) for part in pattern.split("{k:05d}"))
+    regex = re.compile(re.escape(prefix) + r"(\d{5})" + re.escape(suffix) + "$")
+    found = {}
+    for p in directory.glob(f"{prefix}*{suffix}"):
+        m = regex.match(p.name)
+        if m:
+            found[int(m.group(1))] = p
+    return dict(sorted(found.items()))
+
+
+class FFP10Simulations:
+    """The FFP10 simulations of one pipeline in ``directory``: CMB k, noise k, or their sum.
+
+    kind: one of :data:`KINDS` (``"cmb+noise"``: ids held by both). Missing indices inside the
+    range found on disk (e.g. CMB 00970) are skipped and recorded in :attr:`skipped`;
+    :meth:`read` checks that the CMB and noise maps share Nside.
+    """
+
+    def __init__(self, directory, method: str, *, kind: str = KINDS[0], cmb_pattern: str = CMB_PATTERN,
+                 noise_pattern: str = NOISE_PATTERN):
+        self.parts = kind_parts(kind)
+        self.directory, self.method, self.kind = Path(directory), method, kind
+        self.patterns = {"cmb": cmb_pattern, "noise": noise_pattern}
+        self.files = {part: _indices(self.directory, self.patterns[part], method) for part in self.parts}
+        sets = [set(self.files[p]) for p in self.parts]
+        self.ids = np.array(sorted(set.intersection(*sets)), dtype=np.int64)
+        span = set(range(min(max(s, default=-1) for s in sets) + 1))  # pairs exist up to the shorter set
+        self.skipped = {p: sorted(span - set(self.files[p])) for p in self.parts}
+        if self.ids.size == 0:
+            raise FileNotFoundError(f"{self.directory}: no FFP10 {kind} simulation of {method!r} (expected files "
+                                    f"like {[self.patterns[p].format(method=method, k=0) for p in self.parts]})")
+
+    def paths(self, k: int) -> list[Path]:
+        try:
+            return [self.files[p][int(k)] for p in self.parts]
+        except KeyError:
+            raise KeyError(f"{self.directory}: no {self.kind} simulation {k} of {self.method!r} "
+                           f"(skipped: {self.skipped})") from None
+
+    def read(self, k: int, allow_unseen: bool = False) -> StokesMaps:
+        """Q, U of simulation ``k`` (CMB + noise summed for kind 'cmb+noise')."""
+        parts = [read_qu(p, allow_unseen=allow_unseen) for p in self.paths(k)]
+        for m in parts:
+            m.attrs.update(files=[m.attrs["file"]], sim=int(k))
+        return sum_simulation(parts)
+
+    def attrs(self) -> dict:
+        return {"ffp10_directory": str(self.directory), "ffp10_method": self.method, "ffp10_kind": self.kind,
+                "ffp10_n": int(self.ids.size), "ffp10_skipped": dict(self.skipped)}
+
+
+def write_component_map(path, iqu: np.ndarray, *, mask: np.ndarray | None, fwhm_arcmin: float = 5.0,
+                        split: bool = False, beam: tuple[np.ndarray, np.ndarray] | None = None, **kwargs) -> Path:
+    """A ``COMP-MAP`` file from RING μK maps ``iqu (3, npix)`` (written in K_CMB) and a 0/1 ``mask``
+    (TMASK, PMASK and their ``INP`` copies), with HDU 2 ``BEAMTF``: ``beam`` = (INT_BEAM,
+    POL_BEAM), default Gaussians of ``fwhm_arcmin`` for l = 0..min(4·Nside, 4096). ``split``: the
+    3-column half-mission layout without beam HDU. ``kwargs`` go to
+    :func:`ensemble.healpix_fits.write_healpix_table` (e.g. ``ordering``, ``polcconv``, ``header``)."""
+    from astropy.io import fits
+
+    k = np.asarray(iqu) * 1e-6
+    kwargs.setdefault("extname", "COMP-MAP")
+    if split:
+        return write_healpix_table(path, dict(zip(COMP_MAP_COLUMNS[:3], k)), **kwargs)
+    if beam is None:
+        lbeam = min(4 * sphere.npix_to_nside(k.shape[-1]), 4096)
+        beam = (gaussian_beam(fwhm_arcmin, lbeam, 0), gaussian_beam(fwhm_arcmin, lbeam, 2))
+    cols = dict(zip(COMP_MAP_COLUMNS, [*k, mask, mask, *k, mask, mask]))
+    kwargs.setdefault("units", ["K_CMB"] * 3 + [""] * 2 + ["K_CMB"] * 3 + [""] * 2)
+    table = fits.BinTableHDU.from_columns(
+        [fits.Column(name=name, format="D", array=np.asarray(b, dtype=np.float64))
+         for name, b in zip(("INT_BEAM", "POL_BEAM"), beam)], name="BEAMTF")
+    return write_healpix_table(path, cols, hdus=[table], **kwargs)
+
+
+class PlanckSource(Source):
+    """A Planck PR3 component-separation pipeline: the observed map
+    ``COM_CMB_IQU-{pipeline}_*_R3.0*_{split}.fits`` in ``data_dir`` (highest release if several;
+    or ``observed_file``) and the FFP10 simulations in ``sims_dir`` (default ``data_dir``).
+
+    kind: one of :data:`KINDS`; fwhm_arcmin: use a Gaussian beam instead of the file's
+    ``POL_BEAM`` (needed for splits without beam HDU); the simulations use the observed map's
+    beam. allow_unseen: UNSEEN pixels are set to 0 instead of an error.
+    """
+
+    pipeline: ClassVar[str] = ""
+    parts: ClassVar[dict[str, tuple[str, ...]]] = {k: kind_parts(k) for k in KINDS if "+" in k}
+    observed_glob: ClassVar[str] = COMPONENT_MAP.format(pipeline="{pipeline}", nside="*", release="R3.0*",
+                                                        split="{split}")
+
+    def __init__(self, data_dir=".", *, sims_dir=None, observed_file=None, split: str = "full",
+                 kind: str = KINDS[0], fwhm_arcmin: float | None = None, allow_unseen: bool = False):
+        kind_parts(kind)
+        self.data_dir = Path(data_dir)
+        self.sims_dir = Path(sims_dir) if sims_dir is not None else self.data_dir
+        self.observed_file = Path(observed_file) if observed_file is not None else None
+        self.split, self.kind, self.fwhm_arcmin, self.allow_unseen = split, kind, fwhm_arcmin, allow_unseen
+        self._observed = self._ffp10 = self._nside = None
+
+    def observed_path(self) -> Path:
+        if self.observed_file is not None:
+            return self.observed_file
+        pattern = self.observed_glob.format(pipeline=self.pipeline, split=self.split)
+        found = sorted(self.data_dir.glob(pattern))
+        if not found:
+            raise FileNotFoundError(f"{self.data_dir}: no {self.name} map matching {pattern}")
+        return found[-1]
+
+    def observed(self) -> StokesMaps:
+        if self._observed is None:
+            self._observed = read_component_map(self.observed_path(), fwhm_arcmin=self.fwhm_arcmin,
+                                                allow_unseen=self.allow_unseen)
+        return self._observed
+
+    @property
+    def ffp10(self) -> FFP10Simulations:
+        if self._ffp10 is None:
+            self._ffp10 = FFP10Simulations(self.sims_dir, self.pipeline, kind=self.kind)
+        return self._ffp10
+
+    def simulation_ids(self) -> np.ndarray:
+        return self.ffp10.ids
+
+    def _observed_nside(self) -> int:
+        if self._nside is None:
+            self._nside = healpix_nside(self.observed_path())
+        return self._nside
+
+    def simulation(self, sim: int) -> StokesMaps:
+        maps = self.ffp10.read(sim, allow_unseen=self.allow_unseen)
+        if maps.nside != self._observed_nside():
+            raise ValueError(f"simulation {sim} ({maps.attrs['files']}) has Nside {maps.nside} but the observed "
+                             f"map {self.observed_path()} has Nside {self._observed_nside()}")
+        return maps
+
+    def simulation_beam(self) -> np.ndarray:
+        """The observed map's beam, read from its beam HDU alone (or the Gaussian of ``fwhm_arcmin``)."""
+        if self.fwhm_arcmin is not None:
+            return _gaussian(self.fwhm_arcmin, self._observed_nside())
+        if self._observed is not None:
+            return self._observed.beam
+        beam = read_beam(self.observed_path())
+        if beam is None:
+            raise ValueError(f"{self.observed_path()}: no beam HDU for the simulations; set fwhm_arcmin")
+        return beam.pol_beam
+
+    def __getstate__(self):
+        """Pickled without the cached observed maps (workers read what they need)."""
+        return {**self.__dict__, "_observed": None}
+
+    def listing(self) -> dict:
+        """The FFP10 files found: :meth:`FFP10Simulations.attrs` (directory, count, skipped ids)."""
+        return self.ffp10.attrs()
+
+    def attrs(self) -> dict:
+        """What sets the maps: pipeline, split, kind, files and beam."""
+        path = self.observed_path()
+        beam = f"POL_BEAM of {path}" if self.fwhm_arcmin is None else _gaussian_name(self.fwhm_arcmin)
+        return {**super().attrs(), "pipeline": self.pipeline, "split": self.split, "sim_kind": self.kind,
+                "observed_file": str(path), "sims_dir": str(self.sims_dir), "beam": beam,
+                "allow_unseen": self.allow_unseen}
+
+
+def _pipeline_source(pipeline: str, label: str) -> type[PlanckSource]:
+    name = f"{pipeline.capitalize()}Source"
+    return type(name, (PlanckSource,), {
+        "name": pipeline, "pipeline": pipeline, "__module__": __name__, "__qualname__": name,
+        "description": f"Planck PR3 {label} CMB map and its FFP10 simulations",
+        "__doc__": f"The {label} pipeline (:class:`PlanckSource` with pipeline {pipeline!r})."})
+
+
+SmicaSource, NilcSource, SevemSource, CommanderSource = (
+    _pipeline_source(p, label) for p, label in zip(PIPELINES, ("SMICA", "NILC", "SEVEM", "Commander")))

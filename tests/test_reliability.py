@@ -1,0 +1,238 @@
+"""The promises of the stores (docs/reliability.md), each tested the hard way: two writers at
+once, kills swept over the creation of a group, a full disk and a read-only file system at
+every write, Ctrl-C, and a changed observed map."""
+
+import errno
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import yaml
+import zarr
+
+from ensemble import cli, store
+
+from .regression import RESULT_VARS
+
+RUN = {
+    "generator": {"kind": "gaussian-si", "nside": 32, "fwhm_arcmin": 60.0, "root_seed": 7},
+    "simulate": {"store": "maps.zarr", "sims": {"start": 0, "stop": 96}, "chunk_size": 8,
+                 "observed": {"kind": "planted", "root_seed": 1, "params": {"strength": 1.0}}},
+    "measure": {"results": "results.zarr", "group": "cut", "chunk_size": 8,
+                "thresholds": {"start": -1.5, "stop": 1.5, "num": 9},
+                "mask": {"kind": "galactic-cut", "latitude_deg": 20.0}, "directions_nside": 2},
+}
+
+
+def write_config(folder, data=RUN, name="run.yaml"):
+    """``data`` with its stores in ``folder``, written there as ``name``."""
+    data = {**data, "simulate": {**data["simulate"], "store": str(folder / "maps.zarr")},
+            "measure": {**data["measure"], "results": str(folder / "results.zarr")}}
+    path = folder / name
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def ensemble_command(*args, cwd, **kwargs):
+    """``ensemble ARGS`` in a fresh process (started, not waited for)."""
+    return subprocess.Popen([sys.executable, "-m", "ensemble.cli", *map(str, args)], cwd=cwd, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, **kwargs)
+
+
+def results_of(path, group="cut"):
+    out = {}
+    for part in ("sims", "observed"):
+        ds = store.open_dataset(path, f"{group}/{part}")
+        out.update({f"{part}/{name}": ds[name].values for name in RESULT_VARS})
+    return out
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The maps and results of an uninterrupted run."""
+    folder = tmp_path_factory.mktemp("reference")
+    config = write_config(folder)
+    assert cli.main(["simulate", str(config), "--quiet"]) == 0
+    assert cli.main(["measure", str(config), "--quiet"]) == 0
+    return folder, {name: arr[...] for name, arr in zarr.open_group(folder / "maps.zarr").arrays()}, \
+        results_of(folder / "results.zarr")
+
+
+def assert_complete_and_equal(folder, reference):
+    _, maps, results = reference
+    got = {name: arr[...] for name, arr in zarr.open_group(folder / "maps.zarr").arrays()}
+    assert sorted(got) == sorted(maps)
+    for name in maps:
+        assert np.array_equal(got[name], maps[name], equal_nan=True), name
+    if (folder / "results.zarr").exists():
+        for name, values in results_of(folder / "results.zarr").items():
+            assert np.array_equal(values, results[name]), name
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("command", ["simulate", "measure"])
+def test_two_writers_never_share_a_store(tmp_path, reference, command):
+    """Two processes on one store, started together (random offsets up to 0.4 s), many times:
+    one writes, the other fails at once naming the holder (or, once the first has finished,
+    finds nothing to do); the store always ends complete and equal to an uninterrupted run."""
+    rng = np.random.default_rng(0)
+    for trial in range(5):
+        folder = tmp_path / f"trial{trial}"
+        folder.mkdir()
+        config = write_config(folder)
+        if command == "measure":
+            assert cli.main(["simulate", str(config), "--quiet"]) == 0
+        first = ensemble_command(command, config, cwd=folder)
+        time.sleep(rng.uniform(0, 0.4))
+        second = ensemble_command(command, config, cwd=folder)
+        outcomes = []
+        for proc in (first, second):
+            out, err = proc.communicate(timeout=120)
+            outcomes.append((proc.returncode, err))
+        locked = [err for code, err in outcomes if code == 2]
+        assert all(code in (0, 2) for code, _ in outcomes), outcomes
+        assert len(locked) <= 1, outcomes
+        for err in locked:
+            assert "is being written by pid" in err and "remove the lock" in err, err
+        assert_complete_and_equal(folder, reference)
+
+
+def test_stale_lock_of_a_killed_writer_is_taken_over(tmp_path, reference):
+    folder = tmp_path
+    config = write_config(folder)
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import time, sys; from ensemble import store\n"
+        "with store.writing(sys.argv[1]):\n    print('held', flush=True); time.sleep(60)\n"),
+        str(folder / "maps.zarr")], stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    assert cli.main(["simulate", str(config), "--quiet"]) == 2  # held by a live process
+    holder.send_signal(signal.SIGKILL)
+    holder.wait()
+    assert store.lock_path(folder / "maps.zarr").exists()  # left behind by the killed process
+    assert cli.main(["simulate", str(config), "--quiet"]) == 0
+    assert_complete_and_equal(folder, (None, reference[1], {}))
+
+
+def test_kills_swept_over_the_creation_of_a_group(tmp_path, reference):
+    """SIGKILL ``ensemble measure`` at times spread over its start (config, store creation,
+    the observed map, the first chunks): every rerun completes the results bit-identically."""
+    base = tmp_path / "maps"
+    base.mkdir()
+    config = write_config(base)
+    assert cli.main(["simulate", str(config), "--quiet"]) == 0
+    for k, delay in enumerate(np.linspace(0.3, 2.4, 8)):
+        folder = tmp_path / f"kill{k}"
+        folder.mkdir()
+        (folder / "maps.zarr").symlink_to(base / "maps.zarr")
+        write_config(folder)
+        proc = ensemble_command("measure", folder / "run.yaml", cwd=folder)
+        time.sleep(delay)
+        proc.send_signal(signal.SIGKILL)
+        proc.communicate()
+        assert cli.main(["measure", str(folder / "run.yaml"), "--quiet"]) == 0
+        for name, values in results_of(folder / "results.zarr").items():
+            assert np.array_equal(values, reference[2][name]), (delay, name)
+
+
+def _fail_at_write(monkeypatch, n: int, error: OSError):
+    """Make the ``n``-th file written by zarr fail with ``error`` (and every later one)."""
+    import zarr.storage._local as local
+
+    real = local._put
+    count = {"writes": 0}
+
+    def put(path, value, exclusive=False):
+        count["writes"] += 1
+        if count["writes"] >= n:
+            raise OSError(error.errno, error.strerror, str(path))
+        return real(path, value, exclusive)
+
+    monkeypatch.setattr(local, "_put", put)
+    return count
+
+
+@pytest.mark.parametrize("code", [errno.ENOSPC, errno.EACCES, errno.EROFS])
+def test_full_disk_or_read_only_at_any_write(tmp_path, reference, monkeypatch, capsys, code):
+    """A write error at the n-th file of a run, for n swept over the run: one line naming the
+    path and the cause, and the rerun (with the disk fixed) completes bit-identically."""
+    folder = tmp_path
+    config = write_config(folder)
+    for n in (1, 2, 3, 5, 8, 13, 21, 34, 55, 89, 144, 233, 10**6):
+        with monkeypatch.context() as patch:
+            count = _fail_at_write(patch, n, OSError(code, os.strerror(code)))
+            status = cli.main(["simulate", str(config), "--quiet"]) or cli.main(["measure", str(config), "--quiet"])
+        err = capsys.readouterr().err
+        if count["writes"] < n:
+            assert status == 0, err
+            break
+        assert status == 2, err
+        lines = [line for line in err.splitlines() if line.strip()]
+        assert len(lines) == 1 and os.strerror(code) in lines[0] and ".zarr" in lines[0], err
+    assert_complete_and_equal(folder, reference)
+
+
+def test_results_path_that_is_a_file(tmp_path, capsys):
+    config = write_config(tmp_path, {**RUN, "measure": {**RUN["measure"], "source": "stream"}})
+    (tmp_path / "results.zarr").write_text("not a store")
+    assert cli.main(["measure", str(config), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "results.zarr" in err, err
+
+
+def test_ctrl_c_is_one_line_and_the_rerun_resumes(tmp_path, reference):
+    folder = tmp_path
+    config = write_config(folder)
+    (folder / "maps.zarr").symlink_to(reference[0] / "maps.zarr")
+    proc = ensemble_command("measure", config, "--scheduler", "threads", cwd=folder)
+    flags = folder / "results.zarr" / "cut" / "sims" / "complete"
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        if (flags / "zarr.json").exists() and zarr.open_array(flags, mode="r")[:].sum() >= 8:
+            break
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    if proc.returncode == 0:
+        pytest.skip("the run finished before the interrupt")
+    assert proc.returncode == 130, err
+    lines = [line for line in err.splitlines() if "interrupted" in line]
+    assert len(lines) == 1 and "of 96 sims done; rerun the same command to resume" in lines[0], err
+    assert "Traceback" not in err
+    assert cli.main(["measure", str(config), "--quiet"]) == 0
+    for name, values in results_of(folder / "results.zarr").items():
+        assert np.array_equal(values, reference[2][name]), name
+
+
+def test_a_changed_observed_map_is_measured_again(tmp_path, reference, capsys):
+    folder = tmp_path
+    config = write_config(folder)
+    assert cli.main(["simulate", str(config), "--quiet"]) == 0
+    assert cli.main(["measure", str(config), "--quiet"]) == 0
+    first = store.open_dataset(folder / "results.zarr", "cut/observed").D.values
+    import shutil
+
+    shutil.rmtree(folder / "maps.zarr")  # rebuilt with another observed map at the same path
+    other = {**RUN, "simulate": {**RUN["simulate"], "observed": {"kind": "planted", "root_seed": 2,
+                                                                 "params": {"strength": 1.0}}}}
+    config = write_config(folder, other)
+    assert cli.main(["simulate", str(config), "--quiet"]) == 0
+    capsys.readouterr()
+    assert cli.main(["measure", str(config), "--quiet"]) == 0
+    again = store.open_dataset(folder / "results.zarr", "cut/observed")
+    assert again.attrs["observed_sha256"] == zarr.open_group(folder / "maps.zarr")["observed"].attrs["observed_sha256"]
+    assert again.D.values != first
+    assert "warning: result store" in capsys.readouterr().err  # "… the observed map changed (a → b)"
+
+
+def test_a_failed_measure_does_not_tie_the_group_to_its_settings(tmp_path, reference, capsys):
+    (tmp_path / "maps.zarr").symlink_to(reference[0] / "maps.zarr")
+    bad = {**RUN, "measure": {**RUN["measure"], "thresholds": {"start": 50.0, "stop": 90.0, "num": 5}}}
+    assert cli.main(["measure", str(write_config(tmp_path, bad, "bad.yaml")), "--quiet"]) == 2
+    assert "thresholds" in capsys.readouterr().err
+    assert cli.main(["measure", str(write_config(tmp_path)), "--quiet"]) == 0
+    for name, values in results_of(tmp_path / "results.zarr").items():
+        assert np.array_equal(values, reference[2][name]), name
