@@ -1,11 +1,12 @@
-"""Timing of the fused α/D kernel against a naive numpy implementation, the full ``measure``
-call and the transform, per Nside-128 map (lmax 383, 1° FWHM SI Gaussian maps, 33 thresholds
-ν ∈ [−2, 2]) on a 78% Galactic cut and on the full sky.
+"""Timing of the fused α/D kernel against a naive numpy implementation, the same kernel with
+the scalar Minkowski functionals V0–V2, the full ``measure`` call and the transforms, per
+Nside-128 map (lmax 383, 1° FWHM SI Gaussian maps, 33 thresholds ν ∈ [−2, 2]) on a 78% Galactic
+cut and on the full sky.
 
-Run: ``python benchmarks/bench_kernels.py [--repeats 7]`` (about 30 s on 2 cores). Prints the
+Run: ``python benchmarks/bench_kernels.py [--repeats 7]`` (about 40 s on 2 cores). Prints the
 machine, the agreement of the naive implementation with the kernel, and a table of ms per map
 (median and min over the repeats; three times as many for the kernel alone) with the ratio
-naive/fused.
+naive/fused; the α+D and V0–V2 kernels are timed in alternation, so that both see the same load.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ FWHM_ARCMIN = 60.0
 BATCH = 32
 TARGET_MS = 2.0
 TARGET_SPEEDUP = 20.0
+TARGET_FUNCTIONALS = 2.0
 
 
 def naive_tensors(u, u_theta, u_phi, pix, nu, dnu, domega, e_theta, e_phi, weights):
@@ -61,26 +63,32 @@ def naive_args(footprint, thresholds) -> tuple:
             footprint.weights)
 
 
-def kernel_args(block, footprint, thresholds) -> tuple:
+def kernel_args(block, footprint, thresholds, functionals: int = 0) -> tuple:
     """Arguments of ``kernels.fused_batch_tensors`` exactly as ``statistics._measure_block``
-    builds them from a block ``(nsim, 3, npix)``."""
-    return (np.ascontiguousarray(block), *kernel_arguments(footprint, thresholds))
+    builds them from a block ``(nsim, nf, npix)``."""
+    return (np.ascontiguousarray(block), *kernel_arguments(footprint, thresholds), functionals)
 
 
 def timed(fn, repeats: int, per: int = 1) -> tuple[float, float]:
     """Median and min wall time of ``fn()`` over ``repeats`` calls, in ms per ``per`` maps."""
-    times = []
+    return timed_together([fn], repeats, per)[0]
+
+
+def timed_together(fns, repeats: int, per: int = 1) -> list[tuple[float, float]]:
+    """:func:`timed` of each of ``fns``, called in turn within every repeat."""
+    times = [[] for _ in fns]
     for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return 1e3 * float(np.median(times)) / per, 1e3 * min(times) / per
+        for fn, spent in zip(fns, times):
+            start = time.perf_counter()
+            fn()
+            spent.append(time.perf_counter() - start)
+    return [(1e3 * float(np.median(t)) / per, 1e3 * min(t) / per) for t in times]
 
 
 def check_agreement(maps, footprint, thresholds) -> float:
     """Max relative difference (tensor and D tensor) between the naive version and the kernel
     over the maps ``(nsim, 3, npix)``; raises if the bin counts differ or it exceeds 1e-10."""
-    tensor, counts, dtensor, _ = kernels.fused_batch_tensors(*kernel_args(maps, footprint, thresholds))
+    tensor, counts, dtensor, *_ = kernels.fused_batch_tensors(*kernel_args(maps, footprint, thresholds))
     worst = 0.0
     for s, single in enumerate(maps):
         ref = naive_tensors(*single, *naive_args(footprint, thresholds))
@@ -98,7 +106,9 @@ def main(repeats: int) -> None:
     print(f"maps: Nside {NSIDE}, lmax {LMAX}, {FWHM_ARCMIN / 60:g} deg FWHM SI Gaussian (toy spectrum); "
           f"33 thresholds in [-2, 2]; {repeats} repeats, ms per map (median / min)\n")
     generator = GaussianSI(toy_spectrum(LMAX), NSIDE, root_seed=1, bl=gaussian_beam(FWHM_ARCMIN, LMAX), lmax=LMAX)
-    maps64 = generator.draw_batch(range(BATCH))
+    second = GaussianSI(toy_spectrum(LMAX), NSIDE, root_seed=1, bl=gaussian_beam(FWHM_ARCMIN, LMAX), lmax=LMAX,
+                        second_derivatives=True)
+    maps64 = second.draw_batch(range(BATCH))
     maps = {"float64": maps64, "float32": maps64.astype(np.float32)}
     thresholds = Thresholds.uniform(-2, 2, 33)
     footprints = [Footprint(galactic_cut(NSIDE, 12.7), name="galactic-cut-12.7"), Footprint.full_sky(NSIDE)]
@@ -107,24 +117,34 @@ def main(repeats: int) -> None:
     for footprint in footprints:
         label = f"{footprint.name} (fsky {footprint.fsky:.2f})"
         for dtype, block in maps.items():
-            diff = check_agreement(block[:4], footprint, thresholds)
+            first = np.ascontiguousarray(block[:, :3])
+            diff = check_agreement(first[:4], footprint, thresholds)
             print(f"naive vs fused, {label}, {dtype}: max relative difference {diff:.1e} (bin counts equal)")
-            kernels.fused_batch_tensors(*kernel_args(block[:1], footprint, thresholds))  # JIT warm-up
-            fused = {}
+            for level in (0, 2):  # JIT warm-up
+                kernels.fused_batch_tensors(*kernel_args(block[:1], footprint, thresholds, level))
+            fused, functionals = {}, {}
             for n in (1, BATCH):
-                args = kernel_args(block[:n], footprint, thresholds)
-                fused[n] = timed(lambda: kernels.fused_batch_tensors(*args), 3 * repeats, n)  # ~1 ms calls
-            single_args = (*block[0], *naive_args(footprint, thresholds))
+                plain, full_args = kernel_args(first[:n], footprint, thresholds), kernel_args(block[:n], footprint,
+                                                                                             thresholds, 2)
+                fused[n], functionals[n] = timed_together([lambda: kernels.fused_batch_tensors(*plain),
+                                                           lambda: kernels.fused_batch_tensors(*full_args)],
+                                                          3 * repeats, n)  # ~1 ms calls
+            single_args = (*first[0], *naive_args(footprint, thresholds))
             naive = timed(lambda: naive_tensors(*single_args), repeats)
-            measure(block[:1], footprint, thresholds)
-            full = timed(lambda: measure(block, footprint, thresholds), repeats, BATCH)
+            measure(first[:1], footprint, thresholds)
+            full = timed(lambda: measure(first, footprint, thresholds), repeats, BATCH)
             for name, n, (med, low) in (("fused kernel", 1, fused[1]), ("fused kernel", BATCH, fused[BATCH]),
+                                        ("fused kernel + V0-V2", 1, functionals[1]),
+                                        ("fused kernel + V0-V2", BATCH, functionals[BATCH]),
                                         ("measure (xarray)", BATCH, full), ("naive numpy", 1, naive)):
                 rows.append((name, label, dtype, n, med, low, naive[0] / med))
 
     alm = generator.alm(0)
-    synth = timed(lambda: sphere.synthesis_with_derivatives(alm, NSIDE, nthreads=1), repeats)
+    synth, synth2 = timed_together([lambda: sphere.synthesis_with_derivatives(alm, NSIDE, nthreads=1),
+                                    lambda: sphere.synthesis_with_derivatives(alm, NSIDE, nthreads=1, second=True)],
+                                   repeats)
     rows.append(("synthesis_with_derivatives", "full sky", "float64", 1, *synth, None))
+    rows.append(("  with second derivatives", "full sky", "float64", 1, *synth2, None))
 
     header = f"{'step':<28}{'footprint':<30}{'dtype':<9}{'batch':>6}{'median':>10}{'min':>10}{'naive/this':>12}"
     print("\n" + header + "\n" + "-" * len(header))
@@ -139,6 +159,12 @@ def main(repeats: int) -> None:
           f"{'met' if worst_ms <= TARGET_MS else 'MISSED'}")
     print(f"target fused kernel >= {TARGET_SPEEDUP:g}x faster than naive numpy: worst {worst_speedup:.1f}x -> "
           f"{'met' if worst_speedup >= TARGET_SPEEDUP else 'MISSED'}")
+    pairs = [(a[5], b[5]) for a in kernel_rows for b in rows
+             if b[0] == "fused kernel + V0-V2" and b[1:4] == a[1:4]]
+    worst_cost = max(b / a for a, b in pairs)
+    print(f"target fused kernel + V0-V2 <= {TARGET_FUNCTIONALS:g}x the alpha+D kernel (same footprint, dtype, "
+          f"batch; min times, timed in alternation): worst {worst_cost:.2f}x -> "
+          f"{'met' if worst_cost <= TARGET_FUNCTIONALS else 'MISSED'}")
 
 
 if __name__ == "__main__":

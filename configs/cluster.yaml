@@ -1,6 +1,8 @@
+# yaml-language-server: $schema=ensemble-config.schema.json
 # A cluster run: 10,000 Planck 2018 LCDM E-mode simulations at Nside 128, streamed straight
 # into the result store (no map store), on a SLURM cluster through dask-jobqueue
-# (pip install dask-jobqueue). Use --scheduler tcp://host:8786 for a running scheduler.
+# (pip install ".[cluster]"; docs/cluster.md: PBS, a running scheduler, memory per step).
+# Use --scheduler tcp://host:8786 for a running scheduler.
 #   ensemble measure configs/cluster.yaml
 generator:
   kind: lcdm
@@ -26,4 +28,6 @@ compute:
   jobqueue:
     cluster: SLURMCluster
     jobs: 8
-    options: {cores: 8, processes: 8, memory: 16GB, walltime: "02:00:00"}
+    # adapt: true         # between minimum_jobs (default 1) and jobs jobs, as the waiting tasks need
+    # 2 GB per worker process; a measure task of 32 Nside-128 maps needs 0.42 GB with the worker
+    options: {cores: 8, processes: 8, memory: 16GB, walltime: "02:00:00"}  # interface: ib0 (the nodes' network)

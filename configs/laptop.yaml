@@ -1,4 +1,6 @@
+# yaml-language-server: $schema=ensemble-config.schema.json
 # A laptop run: 256 SI Gaussian simulations at Nside 64 on threads.
+#   ensemble run configs/laptop.yaml           # every step below at once (rerun to resume), or one by one:
 #   ensemble simulate configs/laptop.yaml      # build (rerun to resume; raise sims.stop to append)
 #   ensemble measure configs/laptop.yaml       # measure the store into results
 #   ensemble infer configs/laptop.yaml         # p-values into laptop-results.zarr/galcut-33/inference

@@ -1,7 +1,9 @@
+# yaml-language-server: $schema=ensemble-config.schema.json
 # The real-data path on synthetic files in the Planck layouts (docs/sources.md):
 #   ensemble lookalikes lookalikes --nside 128 --nsims 12 --missing-cmb 5
 #   ensemble ingest configs/lookalike_demo.yaml      # rerun to resume
 #   ensemble measure configs/lookalike_demo.yaml
+#   (or: ensemble run configs/lookalike_demo.yaml: ingest, measure, infer, spectra, report)
 source:
   name: smica              # any name of `ensemble sources`; other keys: the source's options
   data_dir: lookalikes

@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=ensemble-config.schema.json
 # SMICA PR3 and its FFP10 simulations, prepared to Nside 128 at 60' (METHOD.md section 1):
 #   ensemble ingest configs/planck_smica.yaml --scheduler processes   # rerun to resume
 #   ensemble measure configs/planck_smica.yaml

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import warnings
 from pathlib import Path
@@ -33,13 +34,66 @@ def _executor(cfg, args):
     return scheduler(**cfg.compute.settings(), progress=not args.quiet)
 
 
-def _demo(args) -> int:
-    from . import pipeline
-    from .compute import Executor
+def _run_config(cfg, args, until: str | None = None, only: str | None = None) -> int:
+    """Every step of ``cfg`` (or those ``until`` / ``only`` select), then the headline numbers."""
+    from . import pipeline, runs
+    from .config import dump_config
 
-    print(pipeline.demo(nside=args.nside, fwhm_arcmin=args.fwhm_arcmin, galactic_cut=args.galactic_cut,
-                        thresholds=args.thresholds, strength=args.strength, nsims=args.nsims, seed=args.seed,
-                        executor=Executor(progress=False)))
+    steps = pipeline.steps_selected(until, only)
+    resolved, text = runs.resolved_path(cfg), dump_config(cfg)
+    if not resolved.exists() or resolved.read_text() != text:
+        resolved.parent.mkdir(parents=True, exist_ok=True)
+        resolved.write_text(text)
+    with _executor(cfg, args) as executor:
+        for task, what in pipeline.run(runs.tasks(cfg, executor), until=until, only=only):
+            print(f"{task.step:<9} {task.target}: {what}", flush=True)
+    if cfg.measure is not None and "report" in steps:
+        print(_headline(runs.report_dir(cfg)))
+    print(f"resolved config: {resolved}")
+    return 0
+
+
+def _headline(out: Path) -> str:
+    """The run's headline numbers (from its summary) and where its report is."""
+    import json
+
+    n = json.loads((out / "summary.json").read_text())
+    extra = "".join(f", {label} {n[key]:.4g}" for key, label in (("gamma", "gamma"), ("D_noise_median_sims",
+                                                                 "noise-only median D")) if key in n)
+    return (f"{n['n_sims']} sims, mask {n['mask']} (f_sky {n['fsky']:.3f}): alpha Fisher p {n['alpha_fisher_p']:.4g}, "
+            f"calibrated p {n['alpha_calibrated_p']:.4g}; D {n['D']:.4g} (p {n['D_p']:.4g}, sims' median "
+            f"{n['D_median_sims']:.4g}){extra}\nreport: {out / 'report.html'}")
+
+
+def _run(args) -> int:
+    return _run_config(_config(args), args, args.until, args.only)
+
+
+def _demo(args) -> int:
+    from importlib.resources import files
+
+    from .config import load_config
+
+    folder = Path(args.folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    embedded = files("ensemble.data") / "demo.yaml"
+    (folder / "demo.yaml").write_text(embedded.read_text())
+    return _run_config(load_config(folder / "demo.yaml", base=folder), args)
+
+
+def _config_command(args) -> int:
+    from .config import dump_config, json_schema
+
+    if args.action == "schema":
+        sys.stdout.write(json_schema())
+        return 0
+    if args.config is None:
+        raise ValueError(f"config {args.action}: give the config file")
+    cfg = _config(args)
+    if args.action == "show":
+        sys.stdout.write(dump_config(cfg))
+    else:
+        print(f"config {args.config}: valid")
     return 0
 
 
@@ -125,7 +179,7 @@ def _infer(args) -> int:
 
 def _report(args) -> int:
     from . import masks, pipeline, query, runs
-    from .config import ReportConfig
+    from .config import ReportConfig, dump_config
 
     cfg, results, group = _results_target(args)
     group = query.resolve_group(results, group)
@@ -133,17 +187,22 @@ def _report(args) -> int:
     nside = int(query.open_part(results, group, "sims").attrs["nside"])
     if cfg is not None:
         footprint = runs.footprint(cfg.measure.mask, nside)
-        maps = args.maps or rep.maps or runs.measured_store(cfg)
+        maps = args.maps or runs.spectra_maps(cfg)
     else:
         footprint = None if args.galactic_cut is None else masks.Footprint(
             masks.galactic_cut(nside, args.galactic_cut), name=f"|b|>{args.galactic_cut:g}")
         maps = args.maps
     maps = Path(maps) if maps is not None and Path(maps).exists() else None
-    out = Path(args.out or rep.out or Path(results).with_name(f"{Path(results).stem}-report") / group)
+    out = Path(args.out or (runs.report_dir(cfg) if cfg else Path(results).with_name(f"{Path(results).stem}-report")
+                            / group))
+    noise = cfg.measure.noise_store if cfg is not None else None
+    noise = noise if noise is not None and cfg.measure.noise_group in query.groups(results) else None
     written = pipeline.report(results, group, out, maps=maps, footprint=footprint,
                               spectra_sims=args.spectra_sims or rep.spectra_sims, apodization_deg=rep.apodization_deg,
                               alpha_nu=rep.alpha_nu, reinfer=args.reinfer, infer_options=_infer_options(args, cfg),
-                              config=runs.recorded(cfg, "generator", "measure", "infer") if cfg else None)
+                              config=runs.recorded(cfg, "generator", "measure", "infer") if cfg else None,
+                              noise=noise, noise_group=cfg.measure.noise_group if noise is not None else None,
+                              config_text=dump_config(cfg) if cfg else None)
     if not args.quiet:
         print(f"report of {results}/{group} in {out}: " + ", ".join(p.name for p in written))
     return 0
@@ -189,6 +248,7 @@ def _lookalikes(args) -> int:
 def _sensitivity(args) -> int:
     from . import pipeline
     from .compute import Executor
+    from .report import write_sensitivity_page
 
     summary = pipeline.sensitivity(
         args.out, dust=args.dust, dust_fwhm_arcmin=args.dust_fwhm_arcmin, anisotropy=args.anisotropy, nside=args.nside,
@@ -199,7 +259,8 @@ def _sensitivity(args) -> int:
     for r in summary["rows"]:
         print(f"{r['gamma']:8g} {r['alpha_fisher_p']:15.3g} {r['alpha_calibrated_p']:13.3g} {r['D']:8.3f} "
               f"{r['D_p']:8.3g}")
-    print(f"written: {args.out}/sensitivity.zarr, sensitivity_{{alpha,D,spectra,maps}}.png, summary.json")
+    page = write_sensitivity_page(args.out, summary)
+    print(f"written: {args.out}/sensitivity.zarr, sensitivity_{{alpha,D,spectra,maps}}.png, summary.json, {page.name}")
     return 0
 
 
@@ -207,7 +268,7 @@ def _add_run_options(parser: argparse.ArgumentParser, chunks: bool = True) -> No
     parser.add_argument("config", help="YAML run configuration")
     parser.add_argument("--scheduler", help="threads | processes | tcp://host:port | jobqueue (overrides the config)")
     if chunks:
-        parser.add_argument("--chunk-size", type=int, help="sims per chunk (overrides the config)")
+        parser.add_argument("--chunk-size", type=_positive, help="sims per chunk (overrides the config)")
     parser.add_argument("--quiet", action="store_true", help="no progress")
 
 
@@ -224,15 +285,23 @@ def _add_infer_options(parser: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ensemble", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser("demo", help="alpha and D of a synthetic SI map and of a planted anisotropic map against SI simulations")
-    demo.add_argument("--nside", type=int, default=128)
-    demo.add_argument("--fwhm-arcmin", type=float, default=60.0)
-    demo.add_argument("--galactic-cut", type=float, default=12.7, help="|b| cut in degrees (12.7: f_sky 0.78)")
-    demo.add_argument("--thresholds", type=int, default=33)
-    demo.add_argument("--strength", type=float, default=1.0, help="planted anisotropy strength")
-    demo.add_argument("--nsims", type=int, default=200, help="SI simulations to compare with")
-    demo.add_argument("--seed", type=int, default=2026)
+    run = sub.add_parser("run", help="every step of a config (simulate or ingest, measure, infer, spectra, report), "
+                                     "skipping what is complete; rerun to resume")
+    _add_run_options(run, chunks=False)
+    run.add_argument("--until", metavar="STEP",
+                     help="stop after this step (simulate ingest measure infer spectra report)")
+    run.add_argument("--only", metavar="STEP", help="run this step only")
+    run.set_defaults(func=_run)
+    demo = sub.add_parser("demo", help="a run of the embedded demo config (a planted anisotropy against 200 SI "
+                                       "simulations) into a folder, with report.html")
+    demo.add_argument("folder", nargs="?", default="ensemble-demo", help="folder of the run (default: ensemble-demo)")
+    demo.add_argument("--quiet", action="store_true", help="no progress")
     demo.set_defaults(func=_demo)
+    conf = sub.add_parser("config", help="check a config without running it, show it resolved, or print the "
+                                         "JSON schema of configs")
+    conf.add_argument("action", choices=("check", "show", "schema"))
+    conf.add_argument("config", nargs="?", help="YAML run configuration (check, show)")
+    conf.set_defaults(func=_config_command)
     simulate = sub.add_parser("simulate", help="build, append to or resume a map store")
     _add_run_options(simulate)
     simulate.set_defaults(func=_simulate)
@@ -305,9 +374,17 @@ def _error_line(exc: BaseException) -> str:
     return str(exc)
 
 
+def _positive(text: str) -> int:
+    """An argparse type: an integer ≥ 1."""
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
+    return value
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run a command; a failure is one line on stderr (exit 2), an interrupt exit 130."""
-    from .pipeline import Interrupted
+    from .compute import Interrupted
 
     args = build_parser().parse_args(argv)
     label = f"ensemble {args.command}"
@@ -325,6 +402,9 @@ def main(argv: list[str] | None = None) -> int:
         except KeyboardInterrupt:
             print(f"{label}: interrupted; rerun the same command to resume", file=sys.stderr)
             return 130
+        except BrokenPipeError:  # the reader of the output went away (`| head`)
+            sys.stdout = open(os.devnull, "w")
+            return 0
         except (ValueError, KeyError, RuntimeError, OSError) as exc:
             print(f"{label}: error: {_error_line(exc)}", file=sys.stderr)
             return 2

@@ -12,21 +12,40 @@ import concurrent.futures
 import importlib
 import logging
 import os
+import time
 from contextlib import contextmanager
 from typing import Callable, Iterable, Iterator, Sequence
 
 from .progress import Progress
 
 
+class Interrupted(RuntimeError):
+    """A step stopped by the user; what was written is kept and a rerun resumes it."""
+
+    def __init__(self, done: int, total: int):
+        super().__init__(f"interrupted; {done} of {total} sims done; rerun the same command to resume")
+        self.done, self.total = done, total
+
+
 class Executor:
     """Runs independent tasks on a thread pool (``client`` None) or a ``distributed.Client``.
 
-    num_threads: threads of the pool (default: all cores); progress: report on stderr."""
+    num_threads: threads of the pool (default: all cores); progress: report on stderr;
+    worker_memory, worker_threads: bytes and tasks at once of one worker process of a cluster
+    whose workers start later (checked by :func:`check_memory`); start: called once, before
+    the first task or shared object is sent (it submits the jobs)."""
 
-    def __init__(self, client=None, num_threads: int | None = None, progress: bool = True):
+    def __init__(self, client=None, num_threads: int | None = None, progress: bool = True, *,
+                 worker_memory: int | None = None, worker_threads: int = 1, start: Callable[[], None] | None = None):
         self.client = client
         self.num_threads = num_threads or os.cpu_count() or 1
         self.progress = progress
+        self.worker_memory, self.worker_threads, self._start = worker_memory, worker_threads, start
+
+    def _started(self) -> None:
+        if self._start is not None:
+            start, self._start = self._start, None
+            start()
 
     @property
     def workers(self) -> int:
@@ -36,10 +55,13 @@ class Executor:
         return max(1, sum(self.client.nthreads().values()))
 
     def share(self, obj):
-        """``obj`` as an argument of many tasks, sent once (scattered to every worker)."""
+        """``obj`` as an argument of many tasks, sent once: the future of a task that returns
+        it, which the scheduler runs again if every worker holding it is lost (scattered data
+        would be lost with them)."""
         if self.client is None:
             return obj
-        return self.client.scatter(obj, broadcast=True, hash=False)
+        self._started()
+        return self.client.submit(_identity, obj, pure=False)
 
     def map(self, fn: Callable, items: Sequence, *args, label: str, weights: Iterable[int] | None = None) -> Iterator:
         """``fn(item, *args)`` for every item, yielded as they finish (in any order), with
@@ -51,6 +73,7 @@ class Executor:
         bar = Progress(sum(weights), label, enabled=self.progress)
         if not items:
             return
+        self._started()
         if self.client is None:
             pool = concurrent.futures.ThreadPoolExecutor(self.num_threads)
             futures = {pool.submit(fn, item, *args): w for item, w in zip(items, weights)}
@@ -84,6 +107,10 @@ class Executor:
             pass
 
 
+def _identity(obj):
+    return obj
+
+
 def task_bytes(nside: int, lmax: int, sims: int) -> int:
     """Memory of a task that draws or reads and measures ``sims`` maps at ``nside`` up to
     ``lmax`` (bytes): float32 maps, complex alms, and one float64 scratch map set."""
@@ -91,9 +118,28 @@ def task_bytes(nside: int, lmax: int, sims: int) -> int:
     return int(sims) * (3 * npix * 4 + nalm * 16) + 3 * npix * 8 + 3 * nalm * 16
 
 
+WORKER_BYTES = 300_000_000
+"""Memory of a worker process before its tasks: Python, the libraries, numba's compiled kernels
+and distributed (0.26 GB measured, ``docs/cluster.md``)."""
+
+
 def check_memory(executor: "Executor", per_task: int, what: str) -> None:
-    """ValueError before any work if the tasks that run at once on this machine's threads
-    would need more memory than is available (a cluster's workers are not checked here)."""
+    """ValueError before any work if the tasks that run at once would need more memory than
+    there is: on this machine's threads, the memory available; on a jobqueue cluster, what a
+    worker process may use of the ``memory`` option before distributed pauses it (other
+    clusters' workers are not checked)."""
+    if executor.worker_memory is not None:
+        import dask
+
+        fraction = dask.config.get("distributed.worker.memory.pause") or 1.0
+        need, usable = WORKER_BYTES + per_task * executor.worker_threads, executor.worker_memory * fraction
+        if need > usable:
+            raise ValueError(f"{what}: a worker process needs about {need / 1e9:.2f} GB ({WORKER_BYTES / 1e9:.2f} GB "
+                             f"itself and {executor.worker_threads} task(s) at once of {per_task / 1e9:.2f} GB) but "
+                             f"is paused at {usable / 1e9:.2f} GB ({fraction:.0%} of the "
+                             f"{executor.worker_memory / 1e9:.2f} GB the cluster's memory option gives it); "
+                             "raise memory, or lower the chunk size or the cores per process")
+        return
     if executor.client is not None:
         return
     import psutil
@@ -107,30 +153,73 @@ def check_memory(executor: "Executor", per_task: int, what: str) -> None:
 
 @contextmanager
 def scheduler(kind: str = "threads", *, num_threads: int | None = None, n_workers: int = 2,
-              threads_per_worker: int = 1, jobqueue: dict | None = None, progress: bool = True) -> Iterator[Executor]:
+              threads_per_worker: int = 1, jobqueue: dict | None = None, progress: bool = True,
+              log_level: str = "WARNING") -> Iterator[Executor]:
     """Start (or connect to) a scheduler and yield its :class:`Executor`.
 
     kind: ``threads``, ``processes`` (a LocalCluster of ``n_workers`` × ``threads_per_worker``),
     ``jobqueue`` (``jobqueue = {"cluster": class name of dask_jobqueue, "jobs": n, "options":
-    {...}}``) or a scheduler's address ``tcp://host:port``. Clients close before their cluster,
-    and distributed's own logging is kept at WARNING."""
+    {...}}``, with ``"adapt": True`` between ``"minimum_jobs"`` and ``jobs`` jobs as the tasks
+    need) or a scheduler's address ``tcp://host:port``. log_level: of distributed's own logging
+    during the run."""
     if kind == "threads":
         yield Executor(None, num_threads, progress)
         return
     from distributed import Client, LocalCluster
 
-    logging.getLogger("distributed").setLevel(logging.WARNING)
-    if kind == "processes":
-        with LocalCluster(processes=True, n_workers=n_workers, threads_per_worker=threads_per_worker,
-                          dashboard_address=None) as cluster, Client(cluster) as client:
-            yield Executor(client, progress=progress)
-    elif kind == "jobqueue":
-        with _jobqueue_cluster(jobqueue or {}) as cluster, Client(cluster) as client:
-            cluster.scale(jobs=int((jobqueue or {}).get("jobs", 1)))
-            yield Executor(client, progress=progress)
-    else:
-        with Client(kind) as client:
-            yield Executor(client, progress=progress)
+    logger = logging.getLogger("distributed")
+    level = logger.level
+    logger.setLevel(log_level)
+    try:
+        if kind == "processes":
+            with LocalCluster(processes=True, n_workers=n_workers, threads_per_worker=threads_per_worker,
+                              dashboard_address=None) as cluster, Client(cluster) as client:
+                yield Executor(client, progress=progress)
+        elif kind == "jobqueue":
+            with _jobqueue_executor(jobqueue or {}, progress) as executor:
+                yield executor
+        else:
+            with Client(kind) as client:
+                yield Executor(client, progress=progress)
+    finally:
+        logger.setLevel(level)
+
+
+@contextmanager
+def _jobqueue_executor(jobqueue: dict, progress: bool) -> Iterator[Executor]:
+    """An executor on a dask-jobqueue cluster whose jobs are submitted before the first task
+    (after the step's memory check). At the end the workers leave first (retired, so that their
+    jobs end by themselves), then the client closes, then the cluster and its scheduler."""
+    from distributed import Client
+
+    with _jobqueue_cluster(jobqueue) as cluster, Client(cluster) as client:
+        job = cluster._dummy_job  # the cluster's own reading of its options and defaults
+        jobs, adaptive = int(jobqueue.get("jobs", 1)), None
+
+        def start():
+            nonlocal adaptive
+            if jobqueue.get("adapt"):
+                adaptive = cluster.adapt(minimum_jobs=int(jobqueue.get("minimum_jobs", 1)), maximum_jobs=jobs)
+            else:
+                cluster.scale(jobs=jobs)
+
+        try:
+            yield Executor(client, progress=progress, worker_memory=int(job.worker_memory / job.worker_processes),
+                           worker_threads=job.worker_process_threads, start=start)
+        finally:
+            if adaptive is not None:
+                adaptive.stop()
+            client.retire_workers(close_workers=True)
+            cluster.scale(0)
+            _until_disconnected(cluster.scheduler)
+
+
+def _until_disconnected(scheduler, timeout: float = 10.0) -> None:
+    """Wait until no worker's stream is open on ``scheduler`` (this process's), so that closing
+    it cancels none (distributed logs each cancelled stream as an ERROR with a traceback)."""
+    deadline = time.monotonic() + timeout
+    while "register-worker" in list(scheduler._comms.values()) and time.monotonic() < deadline:
+        time.sleep(0.05)
 
 
 def _jobqueue_cluster(jobqueue: dict):
@@ -138,7 +227,7 @@ def _jobqueue_cluster(jobqueue: dict):
         module = importlib.import_module("dask_jobqueue")
     except ImportError:
         raise RuntimeError("scheduler: jobqueue needs the dask-jobqueue package "
-                           "(pip install dask-jobqueue), which is not installed") from None
+                           "(pip install 'ensemble[cluster]'), which is not installed") from None
     name = jobqueue.get("cluster", "SLURMCluster")
     cls = getattr(module, name, None)
     if not isinstance(cls, type):

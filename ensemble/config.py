@@ -5,10 +5,17 @@ One YAML file describes a run: ``generator`` and ``simulate`` (a synthetic map s
 and ``compute``. Validation checks each value and names the key's path; what the values build
 (generators, footprints, ensembles) is made by :mod:`ensemble.runs`. This module imports no
 numerical module. See ``configs/*.yaml``.
+
+Strings may name environment variables, ``${NAME}`` or ``${NAME:-default}`` (an unset one
+without a default is an error naming the key); relative paths are taken from the current
+directory, or from ``base`` (:func:`load_config`). :func:`json_schema` is the schema for editors.
 """
 
 from __future__ import annotations
 
+import json
+import os
+import re
 from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Literal
@@ -69,6 +76,10 @@ class ObservedConfig(_Model):
         return GeneratorConfig(**{**run.model_dump(), **update})
 
 
+MAX_SIMS = 10_000_000
+"""The most simulations one range may hold (their ids alone are 80 MB)."""
+
+
 class SimRange(_Model):
     """Simulation ids ``start, start+1, …, stop−1``."""
 
@@ -79,6 +90,8 @@ class SimRange(_Model):
     def _check(self):
         if self.stop <= self.start:
             raise ValueError(f"sims: stop ({self.stop}) must exceed start ({self.start})")
+        if self.stop - self.start > MAX_SIMS:
+            raise ValueError(f"sims: {self.stop - self.start} simulations; at most {MAX_SIMS} in one range")
         return self
 
     def ids(self) -> range:
@@ -135,24 +148,41 @@ class MaskConfig(_Model):
 
 class MeasureConfig(_Model):
     """``source: store`` measures the maps of ``store`` (default: ``simulate.store``, or the
-    ``cmb+noise`` store of ``ingest``); ``source: stream`` draws ``sims`` (default: the
-    ``simulate`` range) from the run's generator without storing them."""
+    first store of ``ingest``), all of them or those of ``sims``; ``source: stream`` draws
+    ``sims`` (default: the ``simulate`` range) from the run's generator without storing them."""
 
     source: Literal["store", "stream"] = "store"
     store: Path | None = None
     sims: SimRange | None = None
     results: Path
-    group: str = Field("default", pattern=r"^[A-Za-z0-9_.+-]+$")
+    group: str = Field("default", pattern=r"^[A-Za-z0-9_+-][A-Za-z0-9_.+-]*$")
     thresholds: ThresholdsConfig = Field(default_factory=ThresholdsConfig)
     mask: MaskConfig = Field(default_factory=MaskConfig)
     directions_nside: int | None = Field(8, ge=1)
     chunk_size: int | None = Field(None, ge=1, description="sims per result chunk; default 16")
+    noise_store: Path | None = Field(None, description="a noise-only map store, measured with the same settings "
+                                                       "into group <group>-noise (its D against the data's)")
+
+    @property
+    def noise_group(self) -> str:
+        return f"{self.group}-noise"
 
 
 class JobqueueConfig(_Model):
+    """``jobs`` jobs of a dask_jobqueue ``cluster`` class; with ``adapt``, between
+    ``minimum_jobs`` and ``jobs`` as the waiting tasks need (``docs/cluster.md``)."""
+
     cluster: str = Field("SLURMCluster", description="a class of dask_jobqueue")
     jobs: int = Field(1, ge=1)
     options: dict = Field(default_factory=dict, description="keyword arguments of the cluster class")
+    adapt: bool = False
+    minimum_jobs: int = Field(1, ge=1, description="with adapt: jobs kept while the step runs")
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.minimum_jobs > self.jobs:
+            raise ValueError(f"minimum_jobs ({self.minimum_jobs}) exceeds jobs ({self.jobs})")
+        return self
 
 
 class ComputeConfig(_Model):
@@ -215,6 +245,13 @@ class SourceConfig(BaseModel):
     model_config = ConfigDict(extra="allow", frozen=True)
 
     name: str
+
+    @model_validator(mode="after")
+    def _check(self):
+        known = entry_points(group="ensemble.sources").names
+        if self.name not in known:
+            raise ValueError(f"unknown source {self.name!r}; known: {sorted(known)}")
+        return self
 
     @property
     def options(self) -> dict:
@@ -291,17 +328,72 @@ class RunConfig(_Model):
         return self
 
 
-def load_config(path: str | Path) -> RunConfig:
-    """Read and validate a YAML run configuration; ValueError naming the file and the field."""
+_VARIABLE = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
+
+
+def _expand(value, where: str):
+    """``value`` with the environment variables of its strings substituted (recursively)."""
+    if isinstance(value, dict):
+        return {k: _expand(v, f"{where}.{k}" if where else str(k)) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_expand(v, f"{where}.{i}") for i, v in enumerate(value)]
+    if not isinstance(value, str):
+        return value
+
+    def substitute(match):
+        name, default = match.groups()
+        if name not in os.environ and default is None:
+            raise ValueError(f"  {where}: environment variable {name} is not set")
+        return os.environ.get(name, default)
+
+    return _VARIABLE.sub(substitute, value)
+
+
+def _rebased(model: BaseModel, base: Path):
+    """``model`` with its relative paths (fields, dict values, nested sections) taken from ``base``."""
+    def move(value):
+        if isinstance(value, Path):
+            return value if value.is_absolute() else base / value
+        if isinstance(value, dict):
+            return {k: move(v) for k, v in value.items()}
+        if isinstance(value, BaseModel):
+            return _rebased(value, base)
+        return value
+
+    return model.model_copy(update={name: move(getattr(model, name)) for name in type(model).model_fields})
+
+
+def parse_config(data, where: str, base: str | Path | None = None) -> RunConfig:
+    """Validate a mapping of sections (read from ``where``); ValueError naming ``where`` and
+    the path of every key that is wrong. base: the folder of relative paths."""
+    if not isinstance(data, dict):
+        raise ValueError(f"config {where}: expected a mapping of sections, got {type(data).__name__}")
+    try:
+        cfg = RunConfig.model_validate(_expand(data, ""))
+    except ValidationError as exc:
+        lines = [f"  {'.'.join(map(str, e['loc'])) or '(top)'}: {e['msg']}" for e in exc.errors()]
+        raise ValueError(f"config {where}: invalid\n" + "\n".join(lines)) from None
+    except ValueError as exc:
+        raise ValueError(f"config {where}: invalid\n{exc}") from None
+    return cfg if base is None else _rebased(cfg, Path(base))
+
+
+def load_config(path: str | Path, base: str | Path | None = None) -> RunConfig:
+    """Read and validate a YAML run configuration; ValueError naming the file and the field.
+    base: the folder relative paths are taken from (default: the current directory)."""
     path = Path(path)
     try:
         data = yaml.safe_load(path.read_text()) or {}
     except (OSError, yaml.YAMLError) as exc:
         raise ValueError(f"config {path}: cannot read ({exc})") from exc
-    if not isinstance(data, dict):
-        raise ValueError(f"config {path}: expected a mapping of sections, got {type(data).__name__}")
-    try:
-        return RunConfig.model_validate(data)
-    except ValidationError as exc:
-        lines = [f"  {'.'.join(map(str, e['loc'])) or '(top)'}: {e['msg']}" for e in exc.errors()]
-        raise ValueError(f"config {path}: invalid\n" + "\n".join(lines)) from None
+    return parse_config(data, str(path), base)
+
+
+def dump_config(cfg: RunConfig) -> str:
+    """The resolved configuration (every default filled in) as YAML."""
+    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
+
+
+def json_schema() -> str:
+    """The JSON schema of a run configuration (for editors: yaml-language-server, VS Code)."""
+    return json.dumps(RunConfig.model_json_schema(), indent=1) + "\n"

@@ -11,6 +11,15 @@ import numpy as np
 FIELDS = ("u", "u_theta", "u_phi")
 """The fields of a prepared map: u, ∂u/∂θ, (1/sinθ) ∂u/∂φ (per radian)."""
 
+SECOND_DERIVATIVES = ("u_theta_theta", "u_phi_phi", "u_theta_phi")
+"""The covariant second derivatives u_;θθ, u_;φφ, u_;θφ in the (e_θ, e_φ) frame (per radian²)."""
+
+ALL_FIELDS = FIELDS + SECOND_DERIVATIVES
+"""The fields of a map with second derivatives; a map holds :data:`FIELDS` or these, in this order."""
+
+SKY_FIELDS = ("T", "E", "B")
+"""What a map is of (its ``field`` attribute): temperature, E or B modes."""
+
 PIXEL_DIM = "cell_ids"
 """The pixel dim (RING pixel ids), named as xdggs expects."""
 

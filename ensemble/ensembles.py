@@ -59,12 +59,13 @@ class Generated:
 
 
 class MapStore:
-    """The map store at ``path`` as an ensemble of its complete simulations (float32 maps).
+    """The map store at ``path`` as an ensemble of its complete simulations (float32 maps), or
+    of those among ``sims``.
 
     Sims recorded as failed (``failed_sims``: unreadable files, ids the source does not offer)
     are left out; any other sim not yet written is an error naming the store."""
 
-    def __init__(self, path):
+    def __init__(self, path, sims=None):
         self.path = Path(path)
         if not (self.path / "zarr.json").exists():
             raise FileNotFoundError(f"map store {self.path}: not found (run `ensemble simulate` or `ensemble ingest` first)")
@@ -81,6 +82,14 @@ class MapStore:
                              f"{missing[:5].tolist()}); rerun the command that builds it to complete it")
         self.positions = np.flatnonzero(complete)
         self.sims = ids[self.positions]
+        if sims is not None:  # a subset, in the store's order
+            wanted = store.sim_ids(sims)
+            absent = wanted[~np.isin(wanted, self.sims)]
+            if absent.size:
+                raise ValueError(f"map store {self.path}: does not hold sims {absent[:10].tolist()} of the run's "
+                                 f"{wanted.size} (it holds {self.sims.size})")
+            keep = np.isin(self.sims, wanted)
+            self.positions, self.sims = self.positions[keep], self.sims[keep]
         self.failed = sorted(failed & set(ids.tolist()))
         self.nside = int(self._attrs["nside"])
 
@@ -107,4 +116,10 @@ class MapStore:
         return self.positions[found]
 
     def observed(self) -> tuple[np.ndarray, dict] | None:
-        return store.observed_map(self.path)
+        """The stored observed map and its attrs; None if the store has none, an error if its
+        values are not those recorded (a write that did not finish, a lost chunk)."""
+        held = store.observed_map(self.path)
+        if held is None and "observed" in zarr.open_group(self.path, mode="r"):
+            raise ValueError(f"map store {self.path}: its observed map does not match its recorded hash (a write "
+                             "that did not finish, or a lost chunk); rerun the command that built it to rewrite it")
+        return held

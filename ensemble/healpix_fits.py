@@ -88,22 +88,25 @@ def unit_factor(unit: str, where: str) -> float:
 
 @contextmanager
 def open_fits(path):
-    """The HDU list of ``path`` (memory-mapped); truncated or unreadable files → FitsFormatError."""
+    """The HDU list of ``path`` (memory-mapped); truncated or unreadable files → FitsFormatError.
+
+    A file shorter than its headers declare is truncated; this is checked from the HDUs' data
+    offsets and sizes, not from astropy's warnings, whose capture is not safe in threads."""
     from astropy.io import fits
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        try:
-            hdul = fits.open(path, memmap=True, lazy_load_hdus=False)
-        except Exception as exc:  # noqa: BLE001 - re-raised naming the file
-            raise FitsFormatError(f"{path}: not a readable FITS file ({type(exc).__name__}: {exc})") from exc
-    problems = [str(w.message) for w in caught if re.search(r"truncat|corrupt|Header size", str(w.message))]
     try:
-        if problems:
-            raise FitsFormatError(f"{path}: truncated or corrupted FITS file ({problems[0]})")
+        hdul = fits.open(path, memmap=True, lazy_load_hdus=False)
+    except Exception as exc:  # noqa: BLE001 - re-raised naming the file
+        raise FitsFormatError(f"{path}: not a readable FITS file ({type(exc).__name__}: {exc})") from exc
+    try:
+        declared = max(h._data_offset + h._data_size for h in hdul)
+        size = path.stat().st_size
+        if size < declared:
+            raise FitsFormatError(f"{path}: truncated or corrupted FITS file ({size} bytes, its headers declare "
+                                  f"{declared})")
         yield hdul
     finally:
         hdul.close()

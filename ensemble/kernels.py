@@ -2,8 +2,9 @@
 
 One fused pass over the unmasked pixels of a map accumulates, for every threshold bin, the
 contour Minkowski tensor W1 (METHOD.md §3) and, in the same pass, the D tensor
-M = Σ_p w_p g_p g_pᵀ (METHOD.md §5). A pixel touches only the threshold bins it falls in.
-The unmasked pixels are visited as runs of consecutive RING pixels, in blocks of at most
+M = Σ_p w_p g_p g_pᵀ (METHOD.md §5) and, when asked, the sums of the scalar Minkowski
+functionals V0 and V2 (METHOD.md §10; V1 is tr W1). A pixel touches only the threshold bins it
+falls in. The unmasked pixels are visited as runs of consecutive RING pixels, in blocks of at most
 :data:`BLOCK` pixels: a vectorised loop computes every per-pixel term of a block, then a short
 scalar loop adds the W1 terms to the pixels' bins. Sums over pixels keep one partial sum per
 position in the block, so the order of the additions is fixed by the mask alone (no fast-math
@@ -72,6 +73,17 @@ def _first_bin(x, nu, half, guess):
     return i
 
 
+@_jit
+def _thresholds_below(x, nu, guess):
+    """The number of thresholds ν_i ≤ x (nu increasing), walking from ``guess`` in [0, nnu]."""
+    n = guess
+    while n > 0 and nu[n - 1] > x:
+        n -= 1
+    while n < nu.size and nu[n] <= x:
+        n += 1
+    return n
+
+
 @numba.njit(nogil=True, cache=True, inline="always")
 def _add_to_bin(sums, i, a, b, c):
     """Add one pixel's W1 terms (a, b, c) and a count of 1 to row i of ``sums (nbin, 4)``."""
@@ -82,22 +94,28 @@ def _add_to_bin(sums, i, a, b, c):
 
 
 @_jit
-def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, domega, tensor, counts, dtensor):
-    """Accumulate the CMT and D tensors of one map (outputs are overwritten).
+def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, domega, tensor, counts, dtensor,
+                      above=None, second=None, curvature=None):
+    """Accumulate the CMT and D tensors of one map (outputs are overwritten) and, when asked,
+    the scalar Minkowski sums.
 
     u, u_theta, u_phi: (npix,) field, ∂u/∂θ, (1/sinθ)∂u/∂φ (RING); runs: (nrun, 2) [first,
     stop) pixel ranges of the unmasked pixels, each within one ring, in increasing order;
     ring: (nrun, 2) cos θ, sin θ of each run's ring; azimuth: (2, n) cos φ, sin φ of the
     unmasked pixels; weights: (n,) their D weights; nu: (nnu,) increasing bin centres; dnu:
     bin width; domega: pixel solid angle (sr). Outputs: tensor (nnu, 3), counts (nnu,) pixels
-    per bin, dtensor (6,).
+    per bin, dtensor (6,); above (nnu,) int64 or None: the unmasked pixels with rescaled value
+    x ≥ ν_i; second (3, npix) [u_;θθ, u_;φφ, u_;θφ] or None, with curvature (nnu,) or None:
+    ``ΔΩ/Δν Σ_bin κ|∇x|``, κ|∇x| = (2 x_;θ x_;φ x_;θφ − x_;θ² x_;φφ − x_;φ² x_;θθ)/|∇x|².
+    Each optional output is compiled in only when given (numba prunes the branches on None).
     Returns the (mean, std) used to rescale the field and the count of NaN, infinite or UNSEEN
-    values among the three maps at the unmasked pixels; if that count is not 0 or the std is 0,
+    values among the maps at the unmasked pixels; if that count is not 0 or the std is 0,
     the outputs are meaningless and must be discarded.
 
     The bin of a pixel is guessed from its rescaled value x, then checked against ν exactly as
     the bin reads (``-Δν/2 <= x - ν_i < Δν/2``); a pixel whose guess is wrong or that may lie
     in more than one bin (rounding at an edge, uneven or overlapping bins) walks the thresholds.
+    The count of thresholds ν_i ≤ x starts from the same guess and walks.
     """
     mean, std = masked_moments(u, runs)
     half = 0.5 * dnu
@@ -109,11 +127,14 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
     padded[0] = -np.inf
     padded[1:nnu + 1] = nu
     xs, ta, tb, tc = np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK)
+    values, tk = np.empty(BLOCK), np.empty(BLOCK)
     guess = np.empty(BLOCK, np.int64)
     d = np.zeros((6, BLOCK))
     dxx, dyy, dzz, dxy, dxz, dyz = d[0], d[1], d[2], d[3], d[4], d[5]
     sums = np.zeros((nnu + 1, 4))  # per bin: the three W1 sums and the pixel count; the
     #                                last row takes pixels in no bin
+    ksum = np.zeros(nnu + 1)  # per bin: Σ κ|∇u| (last row: pixels in no bin)
+    below = np.zeros(nnu + 1, np.int64)  # below[k]: pixels with exactly k thresholds ≤ x
     cos_phi, sin_phi = azimuth[0], azimuth[1]
     nbad = 0
     k = 0  # index of the block's first pixel among the unmasked ones
@@ -125,6 +146,8 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
             ub, thb, phb = u[first:first + m], u_theta[first:first + m], u_phi[first:first + m]
             cb, sb, wb = cos_phi[k:k + m], sin_phi[k:k + m], weights[k:k + m]
             k += m
+            if second is not None:
+                s11, s22, s12 = second[0, first:first + m], second[1, first:first + m], second[2, first:first + m]
             for j in range(m):
                 x = np.float64(ub[j])
                 gt = np.float64(thb[j])
@@ -149,6 +172,14 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
                 tb[j] = inv * gt * gt
                 tc[j] = inv * gt * gp
                 x = (x - mean) * inv_std
+                if above is not None:
+                    values[j] = x
+                if second is not None:
+                    h11 = np.float64(s11[j])
+                    h22 = np.float64(s22[j])
+                    h12 = np.float64(s12[j])
+                    nbad += not (abs(h11) < BAD_LIMIT and abs(h22) < BAD_LIMIT and abs(h12) < BAD_LIMIT)
+                    tk[j] = (2.0 * gt * gp * h12 - gt * gt * h22 - gp * gp * h11) * (inv * inv)
                 x = x if (g2 > 0.0 and abs(x) < FAR) else FAR
                 xs[j] = x
                 guess[j] = min(max(int(np.floor(min(max((x - start) * inv_step, -1.0), float(nnu)))) + 1, 0), nnu)
@@ -156,11 +187,24 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
                 x, i = xs[j], guess[j]
                 if x - padded[i] >= half and x - padded[i + 1] < half and x - padded[i + 2] < -half:
                     # the guess is right and x lies in bin i or in none (the spare last row)
-                    _add_to_bin(sums, i if x - padded[i + 1] >= -half else nnu, ta[j], tb[j], tc[j])
+                    row = i if x - padded[i + 1] >= -half else nnu
+                    _add_to_bin(sums, row, ta[j], tb[j], tc[j])
+                    if curvature is not None:
+                        ksum[row] += tk[j]
+                    if above is not None:
+                        # ν_(i-1) < x < ν_(i+1): i or i + 1 thresholds are ≤ x
+                        if values[j] == x:
+                            below[i + 1 if x >= padded[i + 1] else i] += 1
+                        else:
+                            below[_thresholds_below(values[j], nu, i)] += 1
                     continue
+                if above is not None:
+                    below[_thresholds_below(values[j], nu, i)] += 1
                 i = _first_bin(x, nu, half, i)
                 while i < nnu and x - nu[i] >= -half:
                     _add_to_bin(sums, i, ta[j], tb[j], tc[j])
+                    if curvature is not None:
+                        ksum[i] += tk[j]
                     i += 1
     norm = domega / (16.0 * np.pi * dnu) * inv_std
     for i in range(nnu):
@@ -169,31 +213,48 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
         counts[i] = int(sums[i, 3])
     for c in range(6):
         dtensor[c] = d[c].sum() * inv_std * inv_std
+    if above is not None:
+        n = 0
+        for i in range(nnu - 1, -1, -1):
+            n += below[i + 1]
+            above[i] = n
+    if curvature is not None:
+        for i in range(nnu):
+            curvature[i] = domega / dnu * inv_std * ksum[i]
     return mean, std, nbad
 
 
 @_jit
-def fused_batch_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega):
-    """:func:`fused_map_tensors` over a batch ``maps (nsim, 3, npix)`` = [u, u_;θ, u_;φ] per
-    map (C-contiguous, so that every map is read as contiguous rows).
+def fused_batch_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, functionals=0):
+    """:func:`fused_map_tensors` over a batch ``maps (nsim, nf, npix)`` = [u, u_;θ, u_;φ, …] per
+    map (C-contiguous, so that every map is read as contiguous rows). functionals: 0, the
+    tensors alone; 1, also the V0 sums; 2, also the V2 sums (nf = 6: [u, u_;θ, u_;φ, u_;θθ,
+    u_;φφ, u_;θφ]).
 
-    Returns tensor (nsim, nnu, 3), counts (nsim, nnu), dtensor (nsim, 6) and moments
-    (nsim, 3) = [mean, std, number of invalid pixels].
+    Returns tensor (nsim, nnu, 3), counts (nsim, nnu), dtensor (nsim, 6), moments
+    (nsim, 3) = [mean, std, number of invalid pixels], above (nsim, nnu) int64 and curvature
+    (nsim, nnu) (see :func:`fused_map_tensors`; zero where not asked for).
     """
     nsim = maps.shape[0]
     tensor = np.empty((nsim, nu.size, 3))
     counts = np.empty((nsim, nu.size), dtype=np.int64)
     dtensor = np.empty((nsim, 6))
     moments = np.empty((nsim, 3))
+    above = np.zeros((nsim, nu.size), dtype=np.int64)
+    curvature = np.zeros((nsim, nu.size))
     for s in range(nsim):
-        mean, std, nbad = fused_map_tensors(
-            maps[s, 0], maps[s, 1], maps[s, 2], runs, ring, azimuth, weights, nu, dnu, domega,
-            tensor[s], counts[s], dtensor[s],
-        )
+        args = (maps[s, 0], maps[s, 1], maps[s, 2], runs, ring, azimuth, weights, nu, dnu, domega,
+                tensor[s], counts[s], dtensor[s])
+        if functionals == 0:
+            mean, std, nbad = fused_map_tensors(*args)
+        elif functionals == 1:
+            mean, std, nbad = fused_map_tensors(*args, above[s])
+        else:
+            mean, std, nbad = fused_map_tensors(*args, above[s], maps[s, 3:6], curvature[s])
         moments[s, 0] = mean
         moments[s, 1] = std
         moments[s, 2] = nbad
-    return tensor, counts, dtensor, moments
+    return tensor, counts, dtensor, moments, above, curvature
 
 
 def alpha_from_tensor(tensor: np.ndarray) -> np.ndarray:

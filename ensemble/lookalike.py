@@ -30,6 +30,7 @@ import numpy as np
 
 from . import sphere
 from .beams import gaussian_beam
+from .conventions import default_lmax
 from .generators import gaussian_alm
 from .healpix_fits import write_healpix_table
 from .masks import galactic_cut
@@ -49,7 +50,7 @@ def sky_iqu(nside: int, rng: np.random.Generator, *, fwhm_arcmin: float = 5.0, p
     """A Gaussian CMB sky I, Q, U ``(3, npix)`` RING in μK: alms up to min(3·Nside − 1, 2500)
     drawn T, E, B in that order from ``rng``, times the beam (spin 0 for T, spin 2 for E, B) and
     the pixel window."""
-    lmax = min(3 * nside - 1, 2500)
+    lmax = min(default_lmax(nside), 2500)
     cl = sky_spectra(lmax)
     alm = {c: gaussian_alm(cl[c], rng) for c in ("TT", "EE", "BB")}
     bt, bp = gaussian_beam(fwhm_arcmin, lmax, 0), gaussian_beam(fwhm_arcmin, lmax, 2)
@@ -123,7 +124,7 @@ def write_lookalikes(outdir, nside: int = 256, nsims: int = 4, seed: int = 0, *,
 
 def _write_dust(path: Path, nside: int, rng: np.random.Generator) -> Path:
     """Toy 353 GHz dust: a red Gaussian Q/U (C_l ∝ l^−2.4) modulated by 1/(|sin b| + 0.05)."""
-    lmax = 3 * nside - 1
+    lmax = default_lmax(nside)
     ell = np.arange(lmax + 1, dtype=np.float64)
     cl = np.where(ell >= 2, (np.maximum(ell, 1) / 80.0) ** -2.4, 0.0) * 1e4
     eb = np.stack([gaussian_alm(cl, rng), gaussian_alm(0.5 * cl, rng)])

@@ -17,30 +17,54 @@ from .conventions import FIELDS, PIXEL_DIM
 @dataclass(frozen=True, eq=False)
 class MeasurementSpec:
     """What is measured on every map: the footprint (a :class:`~ensemble.masks.Footprint`),
-    the threshold bins (:class:`~ensemble.statistics.Thresholds`) and the HEALPix grid of
-    directions of f(n) (None: no f)."""
+    the threshold bins (:class:`~ensemble.statistics.Thresholds`), the HEALPix grid of
+    directions of f(n) (None: no f) and the statistics (names of the table; None: its default
+    selection, :func:`ensemble.statistics.select`)."""
 
     footprint: object
     thresholds: object
     directions_nside: int | None = 8
+    statistics: tuple[str, ...] | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "statistics", statistics.select(self.statistics))
+
+    @property
+    def fields(self) -> tuple[str, ...]:
+        """The map fields the statistics read (:func:`ensemble.statistics.fields_needed`)."""
+        return statistics.fields_needed(self.statistics)
 
     def attrs(self) -> dict:
         return {**self.footprint.attrs(), "nu": list(self.thresholds.nu), "dnu": self.thresholds.dnu,
-                "directions_nside": self.directions_nside}
+                "directions_nside": self.directions_nside, "statistics": list(self.statistics)}
 
     def measure(self, maps, what: str | None = None) -> xr.Dataset:
         """:func:`ensemble.statistics.measure` of ``maps`` with this setup."""
         kwargs = {} if what is None else {"what": what}
         return statistics.measure(maps, self.footprint, self.thresholds, directions_nside=self.directions_nside,
-                                  **kwargs)
+                                  statistics=self.statistics, **kwargs)
+
+    def check_fields(self, ensemble) -> None:
+        """ValueError naming the ensemble (a map store by its path) if its maps (the ``fields``
+        of its attrs; absent: :data:`~ensemble.conventions.FIELDS`) lack a field the
+        statistics read."""
+        held = list(ensemble.attrs().get("fields", FIELDS))
+        missing = [f for f in self.fields if f not in held]
+        if missing:
+            users = [n for n in self.statistics if set(missing) & set(statistics.STATISTICS[n].fields)]
+            name = (f"map store {ensemble.path}" if hasattr(ensemble, "path")
+                    else f"the ensemble {type(ensemble).__name__}")
+            raise ValueError(f"{name}: its maps hold the fields {held}, not {missing}, which {users} need; build "
+                             "it with second derivatives (generator second_derivatives, preparation "
+                             "second_derivatives)")
 
     def template(self, nside: int):
         """``template(ids)``: the lazy measurement Dataset of sims ``ids`` (its structure)."""
         npix = 12 * int(nside) ** 2
+        nf = len(self.fields)
 
         def template(ids: np.ndarray) -> xr.Dataset:
-            maps = da.zeros((ids.size, len(FIELDS), npix), dtype=np.float32,
-                            chunks=(max(ids.size, 1), len(FIELDS), npix))
+            maps = da.zeros((ids.size, nf, npix), dtype=np.float32, chunks=(max(ids.size, 1), nf, npix))
             ds = self.measure(labelled(maps, ids))
             ds.attrs = {}
             return ds
@@ -49,7 +73,7 @@ class MeasurementSpec:
 
 
 def labelled(maps, ids) -> xr.DataArray:
-    """Maps ``(n, 3, npix)`` as a DataArray with their sim ids."""
+    """Maps ``(n, nf, npix)`` as a DataArray with their sim ids."""
     return xr.DataArray(maps, dims=("sim", "field", PIXEL_DIM), coords={"sim": np.asarray(ids, dtype=np.int64)})
 
 

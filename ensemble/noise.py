@@ -19,6 +19,7 @@ import numpy as np
 
 from . import sphere
 from .beams import gaussian_beam
+from .conventions import default_lmax
 from .generators import MapGenerator
 
 NOISE_STREAM = 0x6E6F6973  # "nois": the third seed word of every noise simulation
@@ -51,8 +52,8 @@ class PixelNoise(MapGenerator):
         self.rms_uK = float(rms_uK)
         self.fwhm_arcmin = float(fwhm_arcmin)
         self.root_seed = int(root_seed)
-        self.lmax = 3 * self.nside - 1
-        self.lmax_noise = min(self.lmax, 3 * self.nside_noise - 1)
+        self.lmax = default_lmax(self.nside)
+        self.lmax_noise = min(self.lmax, default_lmax(self.nside_noise))
         self.bl = gaussian_beam(self.fwhm_arcmin, self.lmax, spin=2)
         self.units = "uK"
 
@@ -205,8 +206,8 @@ class SumGenerator(MapGenerator):
 
 
 def _fixed_lmax(kind: str, nside: int, lmax: int | None) -> None:
-    if lmax is not None and lmax != 3 * int(nside) - 1:
-        raise ValueError(f"generator {kind!r}: lmax is 3*nside-1 = {3 * int(nside) - 1}, got lmax {lmax}")
+    if lmax is not None and lmax != default_lmax(nside):
+        raise ValueError(f"generator {kind!r}: lmax is 3*nside-1 = {default_lmax(nside)}, got lmax {lmax}")
 
 
 def white_noise(*, nside: int, lmax: int | None = None, fwhm_arcmin: float = 60.0, pixwin: bool = False,

@@ -8,7 +8,8 @@ notebooks call the same functions.
 - :func:`measure`: an ensemble (generated, stored or prepared) into a result group;
 - :func:`infer`: observed against simulations, written to ``<group>/inference``;
 - :func:`report`: figures and summary of a result group;
-- :func:`sensitivity`: the toy nSI study.
+- :func:`sensitivity`: the toy nSI study;
+- :func:`run`: the tasks of a whole run in order, skipping those that are current.
 
 Every writing step holds the store's lock and writes by the store protocol of
 :mod:`ensemble.store`, so an interrupted run is completed by running it again, and a rerun
@@ -21,23 +22,16 @@ import warnings
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable, Iterator
 
 import numpy as np
 import xarray as xr
 
 from . import store
-from .compute import Executor, check_memory, task_bytes
+from .compute import Executor, Interrupted, check_memory, task_bytes
 from .measurement import MeasurementSpec, labelled
-from .conventions import PROVENANCE_KEYS, digest, jsonable
+from .conventions import PROVENANCE_KEYS, default_lmax, digest, jsonable
 from .provenance import provenance_attrs
-
-
-class Interrupted(RuntimeError):
-    """A step stopped by the user; what was written is kept and a rerun resumes it."""
-
-    def __init__(self, done: int, total: int):
-        super().__init__(f"interrupted; {done} of {total} sims done; rerun the same command to resume")
-        self.done, self.total = done, total
 
 
 class IngestWarning(UserWarning):
@@ -51,39 +45,44 @@ def _resolve(executor: Executor | None) -> Executor:
 def _run(executor: Executor, fn, chunks, *args, table: store.Table, label: str):
     """Run ``fn((lo, hi, ids), *args)`` for every chunk; Ctrl-C becomes :class:`Interrupted`."""
     items = [(lo, hi, table.sims[lo:hi]) for lo, hi in chunks]
-    done = int(table.complete.sum()) - sum(int(table.complete[lo:hi].sum()) for lo, hi in chunks)
     try:
-        for lo, hi in executor.map(fn, items, *args, label=label, weights=[hi - lo for lo, hi, _ in items]):
-            done += hi - lo
-    except KeyboardInterrupt:
-        raise Interrupted(done, table.sims.size) from None
+        list(executor.map(fn, items, *args, label=label, weights=[hi - lo for lo, hi, _ in items]))
+    except KeyboardInterrupt:  # the running chunks have finished: count what the store holds
+        raise Interrupted(int(store.Table(table.path, table.group).complete.sum()), table.sims.size) from None
     return [lo for lo, _ in chunks]
 
 
 # --- simulate -----------------------------------------------------------------------------------
 
 def _simulate_chunk(item, ensemble, path: str) -> tuple[int, int]:
+    from .kernels import count_invalid
+
     lo, hi, ids = item
     maps = ensemble.draw_batch(ids, dtype=np.float32)
+    bad = [int(sim) for sim, m in zip(ids, maps) if count_invalid(m.reshape(-1))]
+    if bad:
+        raise ValueError(f"map store {path}: the generator drew non-finite maps for sims {bad[:10]} "
+                         "(its parameters overflow?); nothing of them was written")
     store.write_chunk(path, None, xr.Dataset({"maps": (("sim", "field", "cell_ids"), maps)}), lo, hi)
     return lo, hi
 
 
-def _observed_to_store(path: Path, ensemble) -> None:
-    """Write the ensemble's observed map unless the store holds this one; an error if the
-    store holds another."""
+def _observed_to_write(path: Path, ensemble) -> tuple[np.ndarray, dict] | None:
+    """The ensemble's observed map unless the store holds this one; an error if the store
+    holds another (checked before the store is touched)."""
     observed = ensemble.observed()
     if observed is None:
-        return
+        return None
     maps, attrs = observed
-    held = store.observed_map(path)
-    if held is not None:
-        if held[1]["observed_sha256"] != digest(np.asarray(maps, dtype=np.float32)):
-            raise store.StoreMismatch(
-                f"map store {path}: holds another observed map ({held[1]['observed_sha256']}, "
-                f"{held[1].get('generator', '')}) than the run's; use another store")
-        return
-    store.write_observed_map(path, maps, attrs)
+    if not np.isfinite(maps).all():
+        raise ValueError(f"map store {path}: the run's observed map holds non-finite values; nothing was written")
+    held = store.observed_map(path) if (path / "zarr.json").exists() else None
+    if held is None:
+        return observed
+    if held[1]["observed_sha256"] != digest(np.asarray(maps, dtype=np.float32)):
+        raise store.StoreMismatch(f"map store {path}: holds another observed map ({held[1]['observed_sha256']}, "
+                                  f"{held[1].get('generator', '')}) than the run's; use another store")
+    return None
 
 
 def simulate(ensemble, path, *, chunk_size: int = 16, executor: Executor | None = None,
@@ -97,10 +96,15 @@ def simulate(ensemble, path, *, chunk_size: int = 16, executor: Executor | None 
     attrs = {**ensemble.attrs(), "chunk_size": chunk_size, **provenance_attrs(config)}
     check_memory(executor, task_bytes(ensemble.nside, attrs.get("lmax", 3 * ensemble.nside - 1), chunk_size),
                  f"simulate {path}")
-    with store.writing(path):
-        table = store.open_table(path, None, store.map_template(ensemble.nside, attrs.get("units", "")), ensemble.sims,
-                                 chunk=chunk_size, attrs=attrs, label=f"map store {path}")
-        _observed_to_store(path, ensemble)
+    with store.writing(path, kind="map"):
+        if (path / "zarr.json").exists():  # the maps' settings first: the most telling mismatch
+            store.check_attrs(f"map store {path}", store.read_attrs(path), attrs)
+        observed = _observed_to_write(path, ensemble)
+        template = store.map_template(ensemble.nside, attrs.get("units", ""), attrs.get("fields"))
+        table = store.open_table(path, None, template, ensemble.sims, chunk=chunk_size, attrs=attrs,
+                                 label=f"map store {path}")
+        if observed is not None:
+            store.write_observed_map(path, *observed)
         return _run(executor, _simulate_chunk, table.pending(), executor.share(ensemble), str(path), table=table,
                     label=f"simulate {path.name}")
 
@@ -114,12 +118,17 @@ def _measure_chunk(item, ensemble, spec: MeasurementSpec, results: str, group: s
     return lo, hi
 
 
-def _measure_observed(ensemble, spec: MeasurementSpec, results: Path, group: str, attrs: dict) -> None:
+DERIVED_PARTS = ("inference", "spectra")
+"""The parts of a result group computed from its measurements, removed when they change."""
+
+
+def _measure_observed(ensemble, spec: MeasurementSpec, results: Path, group: str, attrs: dict) -> bool:
     """Measure the observed map unless the group holds the measurement of this very map (its
-    content hash); a changed observed map is measured again, with a warning."""
+    content hash); a changed observed map is measured again, with a warning. True if it was
+    measured."""
     observed = ensemble.observed()
     if observed is None:
-        return
+        return False
     maps, obs_attrs = observed
     maps = np.asarray(maps, dtype=np.float32)
     sha = digest(maps)
@@ -127,7 +136,7 @@ def _measure_observed(ensemble, spec: MeasurementSpec, results: Path, group: str
     if (part / "zarr.json").exists():
         held = store.open_dataset(results, f"{group}/observed").attrs
         if held.get("observed_sha256") == sha and store.same_attrs(held, spec.attrs()):
-            return
+            return False
         if held.get("observed_sha256") != sha:
             warnings.warn(f"result store {results} group {group!r}: the observed map changed "
                           f"({held.get('observed_sha256')} → {sha}); measuring it again", stacklevel=3)
@@ -135,6 +144,7 @@ def _measure_observed(ensemble, spec: MeasurementSpec, results: Path, group: str
     ds.attrs = jsonable({**attrs, **{k: v for k, v in obs_attrs.items() if k not in PROVENANCE_KEYS},
                          "observed_sha256": sha})
     store.write_dataset(ds, results, f"{group}/observed")
+    return True
 
 
 def measure(ensemble, results, spec: MeasurementSpec, *, group: str = "default", chunk_size: int | None = None,
@@ -145,16 +155,21 @@ def measure(ensemble, results, spec: MeasurementSpec, *, group: str = "default",
     StoreMismatch). Returns the start positions of the chunks measured by this call."""
     executor = _resolve(executor)
     results = Path(results)
+    spec.check_fields(ensemble)
     attrs = {**ensemble.attrs(), **spec.attrs()}
     chunk = chunk_size or 16
     check_memory(executor, task_bytes(ensemble.nside, attrs.get("lmax", 3 * ensemble.nside - 1), chunk),
                  f"measure {results}")
-    with store.writing(results):
+    store.check_group_name(group)
+    with store.writing(results, kind="result"):
         table = store.open_table(results, f"{group}/sims", spec.template(ensemble.nside), ensemble.sims, chunk=chunk,
                                  attrs={**attrs, **provenance_attrs(config)},
                                  label=f"result store {results} group {group!r}")
-        _measure_observed(ensemble, spec, results, group, {**attrs, **provenance_attrs(config)})
-        return _run(executor, _measure_chunk, table.pending(), executor.share(ensemble), executor.share(spec),
+        changed = _measure_observed(ensemble, spec, results, group, {**attrs, **provenance_attrs(config)})
+        pending = table.pending()
+        if changed or pending:  # what was inferred from the group no longer holds
+            store.remove_parts(results, group, DERIVED_PARTS)
+        return _run(executor, _measure_chunk, pending, executor.share(ensemble), executor.share(spec),
                     str(results), group, table=table, label=f"measure {group}")
 
 
@@ -170,6 +185,11 @@ def infer(results, group: str | None = None, *, estimator: str = "add-one", limi
     group = query.resolve_group(results, group)
     sims, observed = query.open_part(results, group, "sims"), query.open_part(results, group, "observed")
     options = {"estimator": estimator, "limits": limits, "nu_range": tuple(nu_range), "beta": beta}
+    nu = sims.nu.values
+    inside = (nu >= nu_range[0]) & (nu <= nu_range[1])
+    if not inside.any():
+        raise ValueError(f"nu range [{nu_range[0]:g}, {nu_range[1]:g}] holds no threshold of {results}/{group} "
+                         f"(thresholds {nu[0]:g}..{nu[-1]:g}); nothing was written")
     ds = inference.infer(observed, sims, **options).load()
     attrs = {(f"results_{k}" if k in PROVENANCE_KEYS else k): v for k, v in sims.attrs.items()}
     attrs.update({f"observed_{k}": v for k, v in observed.attrs.items()
@@ -177,24 +197,31 @@ def infer(results, group: str | None = None, *, estimator: str = "add-one", limi
     ds.attrs = jsonable({**attrs, "results_store": f"{results}/{group}",
                          **{f"infer_{k}": (list(v) if isinstance(v, tuple) else v) for k, v in options.items()},
                          **provenance_attrs(config)})
-    with store.writing(results):
+    with store.writing(results, kind="result"):
         store.write_dataset(ds, results, f"{group}/inference")
     return query.open_part(results, group, "inference")
 
 
 def report(results, group: str | None, out, *, maps=None, footprint=None, spectra_sims: int = 100,
            apodization_deg: float = 5.0, alpha_nu: float = 0.0, reinfer: bool = False,
-           infer_options: dict | None = None, config: dict | None = None) -> list[Path]:
-    """Figures and summary of ``results``/``group`` in ``out`` (inferring first if the group
-    has no inference, or if ``reinfer``); maps: a map store for the power spectra."""
+           infer_options: dict | None = None, config: dict | None = None, noise=None, noise_group: str | None = None,
+           config_text: str | None = None) -> list[Path]:
+    """Figures, summary and ``report.html`` of ``results``/``group`` in ``out`` (inferring first
+    the groups without inference, or all if ``reinfer``); maps: a map store for the power
+    spectra (stored in ``<group>/spectra``); noise: a noise-only map store for γ; noise_group:
+    the group of the noise-only measurement; config_text: the resolved config for the page."""
     from . import query
     from . import report as reports
 
     group = query.resolve_group(results, group)
-    if reinfer or "inference" not in query.groups(results)[group]:
-        infer(results, group, **(infer_options or {}), config=config)
-    return reports.write_report(results, group, out, maps=maps, footprint=footprint, spectra_sims=spectra_sims,
-                                apodization_deg=apodization_deg, alpha_nu=alpha_nu)
+    for name in (group, noise_group) if noise_group is not None else (group,):
+        if reinfer or "inference" not in query.groups(results)[name]:
+            infer(results, name, **(infer_options or {}), config=config)
+    spec = None if maps is None else spectra(results, group, maps, footprint, nsims=spectra_sims,
+                                             apodization_deg=apodization_deg, noise=noise)
+    return reports.write_report(results, group, out, spectra=spec, footprint=footprint, alpha_nu=alpha_nu,
+                                noise_group=noise_group, config_text=config_text,
+                                stores={label: path for label, path in (("maps", maps), ("noise maps", noise)) if path})
 
 
 # --- ingest -------------------------------------------------------------------------------------
@@ -227,23 +254,29 @@ def _read(ensemble, sim: int):
         return False, f"{type(exc).__name__}: {exc}"
 
 
-def _ingest_sim(item, ensembles: dict, targets: dict) -> tuple[int, dict, list[str]]:
-    """Prepare simulation ``sim`` for every kind of ``targets`` (kind → (store path, position))
-    and write it; a kind whose parts are ingested too is summed from them, each file read once.
-    Returns ``(sim, {kind: None or the read error}, notes)``."""
+def _ingest_sim(item, ensembles: dict, targets: dict) -> tuple[int, dict, dict]:
+    """Prepare simulation ``sim`` for every store of ``targets`` (store → (path, position)) and
+    write it; stores of one kind of simulation (their ensembles' ``kind``, else the store's name;
+    e.g. its T, E and B stores) share one read, and a kind whose parts are ingested too is
+    summed from them, each file read once. Returns ``(sim, {store: None or the read error},
+    {store: the readers' notes on its files}``)."""
     from .planck import sum_simulation
 
     sim, kinds = item
-    sums = {k: ensembles[k].source.parts.get(k, ()) for k in kinds}
-    needs = {k: p if p and set(p) <= ensembles.keys() else (k,) for k, p in sums.items()}
-    order = sorted(kinds, key=lambda k: needs[k] != (k,))  # sums last, from the parts already read
-    read, status, notes = {}, {}, []
+    kind_of = {k: ensembles[k].kind or k for k in ensembles}
+    reader = {}
+    for k in sorted(ensembles, key=lambda k: ensembles[k].config.field != "T"):  # T stores need I read
+        reader.setdefault(kind_of[k], k)
+    sums = {k: ensembles[k].source.parts.get(kind_of[k], ()) for k in kinds}
+    needs = {k: p if p and set(p) <= reader.keys() else (kind_of[k],) for k, p in sums.items()}
+    order = sorted(kinds, key=lambda k: needs[k] != (kind_of[k],))  # sums last, from the parts already read
+    read, status, notes, part_notes = {}, {}, {}, {}
     for i, kind in enumerate(order):
         for p in needs[kind]:
             if p not in read:
-                read[p] = _read(ensembles[p], sim)
-                if read[p][0]:
-                    notes.extend(n for n in read[p][1].attrs.get("notes", []) if n not in notes)
+                read[p] = _read(ensembles[reader[p]], sim)
+                part_notes[p] = read[p][1].attrs.get("notes", []) if read[p][0] else []
+        notes[kind] = list(dict.fromkeys(n for p in needs[kind] for n in part_notes[p]))
         got = [read[p] for p in needs[kind]]
         for p in set(needs[kind]) - {p for k in order[i + 1:] for p in needs[k]}:
             del read[p]
@@ -278,29 +311,29 @@ def ingest(ensembles: dict, stores: dict, sims=None, *, skip_bad_files: bool = F
     ``skip_bad_files``, the run fails at the end with :class:`BadFiles` listing them.
     Assumptions and doubts of the readers (``notes``) are warned of and recorded."""
     executor = _resolve(executor)
-    reports, targets = {}, {}
+    reports, targets, warned = {}, {}, set()
     with ExitStack() as locks:
         for kind, path in stores.items():
-            locks.enter_context(store.writing(path))
+            locks.enter_context(store.writing(path, kind="map"))
             reports[kind], targets[kind] = _open_ingested(kind, Path(path), ensembles[kind], sims, config)
         lacking = [k for k in stores if store.observed_map(stores[k]) is None]
         shared = executor.share(ensembles)
         for observed in executor.map(_prepare_observed, [lacking], shared, label="observed maps") if lacking else []:
             for kind, (maps, attrs) in zip(lacking, observed):
-                _warn_notes(attrs.get("notes", []))
+                _warn_notes(attrs.get("notes", []), warned)
                 store.write_observed_map(stores[kind], maps, attrs)
         ids = sorted(set().union(*(t.keys() for t in targets.values())))
         items = [(sim, [k for k in stores if sim in targets[k]]) for sim in ids]
         try:
             for sim, status, notes in executor.map(_ingest_sim, items, shared, targets, label="ingest"):
-                _warn_notes(notes)
+                _warn_notes([n for kind_notes in notes.values() for n in kind_notes], warned)
                 for kind, error in status.items():
                     if error is None:
                         reports[kind].prepared.append(sim)
                     else:
                         reports[kind].bad[sim] = error
-                    if notes:
-                        reports[kind].notes[sim] = notes
+                    if notes.get(kind):
+                        reports[kind].notes[sim] = notes[kind]
         except KeyboardInterrupt:
             done = sum(len(r.prepared) for r in reports.values())
             raise Interrupted(done, sum(len(t) for t in targets.values())) from None
@@ -320,11 +353,12 @@ def ingest(ensembles: dict, stores: dict, sims=None, *, skip_bad_files: bool = F
 def _open_ingested(kind: str, path: Path, ensemble, sims, config: dict | None) -> tuple[StoreReport, dict]:
     """Open (or create) the map store of ``kind`` for the ids of ``sims`` its source offers;
     its report and the sims still to write, ``{sim: (path, position)}``."""
-    checked = {**ensemble.attrs(), "sim_kind": kind}  # before the listing of the simulations
+    checked = {**ensemble.attrs(), "sim_kind": ensemble.kind or kind}  # before the listing of the simulations
     offered = np.asarray(ensemble.sims, dtype=np.int64)
     wanted = offered if sims is None else store.sim_ids(sims)
     ids, unavailable = wanted[np.isin(wanted, offered)], wanted[~np.isin(wanted, offered)]
-    table = store.open_table(path, None, store.map_template(ensemble.nside, checked.get("units", "")), ids, chunk=1,
+    template = store.map_template(ensemble.nside, checked.get("units", ""), checked.get("fields"))
+    table = store.open_table(path, None, template, ids, chunk=1,
                              attrs={**checked, "chunk_size": 1, **provenance_attrs(config)},
                              label=f"map store {path}")
     store.set_attrs(path, {**ensemble.source.listing(), "unavailable_sims": unavailable.tolist()})
@@ -332,9 +366,12 @@ def _open_ingested(kind: str, path: Path, ensemble, sims, config: dict | None) -
     return StoreReport(kind, path, unavailable=unavailable.tolist()), todo
 
 
-def _warn_notes(notes) -> None:
+def _warn_notes(notes, warned: set) -> None:
+    """Warn of each note not yet warned of in this run."""
     for note in notes:
-        warnings.warn(note, IngestWarning, stacklevel=3)
+        if note not in warned:
+            warned.add(note)
+            warnings.warn(note, IngestWarning, stacklevel=3)
 
 
 def _record_failures(report: StoreReport) -> None:
@@ -354,43 +391,7 @@ def _record_failures(report: StoreReport) -> None:
     report.prepared.sort()
 
 
-# --- the demo and the sensitivity study ---------------------------------------------------------
-
-def demo(*, nside: int = 128, fwhm_arcmin: float = 60.0, galactic_cut: float = 12.7, thresholds: int = 33,
-         strength: float = 1.0, nsims: int = 200, seed: int = 2026, executor: Executor | None = None) -> str:
-    """α and D of an SI map and of a planted-anisotropy map against ``nsims`` Planck 2018 ΛCDM
-    E-mode simulations; returns the table as text."""
-    from . import beams, generators, inference, masks, spectra, statistics
-    from .ensembles import Generated
-    from .measurement import measured
-
-    lmax = 3 * nside - 1
-    cl = spectra.planck2018_lcdm("EE", lmax)
-    bl = beams.gaussian_beam(fwhm_arcmin, lmax, spin=2)
-    footprint = masks.Footprint(masks.galactic_cut(nside, galactic_cut), name=f"|b|>{galactic_cut:g}")
-    spec = MeasurementSpec(footprint, statistics.Thresholds.uniform(-2, 2, thresholds), directions_nside=None)
-    sims = measured(Generated(generators.GaussianSI(cl, nside, root_seed=seed, bl=bl), range(nsims)), spec,
-                    executor=executor, dtype=np.float64, label="demo simulations")
-    maps = {"SI map": generators.GaussianSI(cl, nside, root_seed=seed + 1, bl=bl),
-            "planted": generators.PlantedAnisotropy(cl, nside, strength, root_seed=seed + 1, bl=bl)}
-    results = {name: inference.infer(spec.measure(gen.draw(0)), sims, beta=False) for name, gen in maps.items()}
-    lines = [f"Planck 2018 LCDM EE, Nside {nside}, lmax {lmax}, {fwhm_arcmin:g}' FWHM, mask {footprint.name} "
-             f"(f_sky {footprint.fsky:.3f}), {thresholds} thresholds (dnu {spec.thresholds.dnu:g}), "
-             f"{nsims} SI simulations",
-             f"{'nu':>6} {'sims: median':>13} {'68% limits':>17} " + " ".join(f"{n:>10}" for n in results)]
-    sim_alpha = next(iter(results.values())).alpha
-    for k, nu in enumerate(spec.thresholds.nu):
-        med, low, high = (float(sim_alpha.sel(result=r)[k]) for r in ("median", "low", "high"))
-        row = " ".join(f"{float(r.alpha.sel(result='value')[k]):10.4f}" for r in results.values())
-        lines.append(f"{nu:6.3f} {med:13.4f}   [{low:.4f}, {high:.4f}] {row}")
-    for label, pick in [("alpha Fisher p", lambda r: float(r.alpha_fisher_p)),
-                        ("alpha calibrated p", lambda r: float(r.alpha_calibrated_p)),
-                        ("D", lambda r: float(r.D.sel(result="value"))),
-                        ("D p", lambda r: float(r.D.sel(result="p")))]:
-        lines.append(f"{label:>39} " + " ".join(f"{pick(r):10.4g}" for r in results.values()))
-    lines.append(f"{'D of the simulations: median':>39} {float(sims.D.median()):10.4f}")
-    return "\n".join(lines)
-
+# --- the sensitivity study ---------------------------------------------------------------------
 
 def sensitivity(out, *, dust=None, dust_fwhm_arcmin: float = 5.0, anisotropy: float = 0.1, nside: int = 128,
                 fwhm_arcmin: float = 60.0, gammas=(np.inf, 2.0, 1.0, 0.5), nsims: int = 1000, thresholds: int = 33,
@@ -435,3 +436,100 @@ def sensitivity(out, *, dust=None, dust_fwhm_arcmin: float = 5.0, anisotropy: fl
     summary = {"signal": source, "fsky": footprint.fsky, "nsims": nsims, "rows": rows}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+# --- run: every step a configuration implies ----------------------------------------------------
+
+STEPS = ("simulate", "ingest", "measure", "infer", "spectra", "report")
+"""The steps of :func:`run`, in order."""
+
+
+@dataclass(frozen=True)
+class Task:
+    """One step of a run on one target. ``action()`` does what is left of it and says what it
+    did (None: nothing was left); ``current()``, if given, is True when the step's outputs exist,
+    are complete and were made with the run's settings, so that ``action`` is not called (steps
+    without it, those of the store protocol, are no-ops when complete)."""
+
+    step: str
+    target: str
+    action: Callable[[], str | None]
+    current: Callable[[], bool] | None = None
+
+
+def steps_selected(until: str | None = None, only: str | None = None) -> tuple[str, ...]:
+    """The steps of a run up to ``until`` (included), or ``only`` that one."""
+    for name in (until, only):
+        if name is not None and name not in STEPS:
+            raise ValueError(f"unknown step {name!r}; steps: {', '.join(STEPS)}")
+    if only is not None:
+        return (only,)
+    return STEPS[:STEPS.index(until) + 1] if until is not None else STEPS
+
+
+def run(tasks, *, until: str | None = None, only: str | None = None) -> Iterator[tuple[Task, str]]:
+    """Do the ``tasks`` of the selected steps in order, skipping those that are current;
+    yields ``(task, what it did or "complete")`` as each is done."""
+    selected = steps_selected(until, only)
+    for task in (t for t in tasks if t.step in selected):
+        if task.current is not None and task.current():
+            yield task, "complete"
+        else:
+            yield task, task.action() or "complete"
+
+
+def inference_current(results, group: str, options: dict) -> bool:
+    """True if ``<group>/inference`` exists and was inferred with ``options`` from the group's
+    simulations and observed map as they are now."""
+    from . import query
+
+    if "inference" not in query.groups(results).get(group, []):
+        return False
+    held = query.open_part(results, group, "inference")
+    sims, observed = query.open_part(results, group, "sims"), query.open_part(results, group, "observed")
+    expect = {**{f"infer_{k}": v for k, v in options.items()},
+              "observed_observed_sha256": observed.attrs.get("observed_sha256")}
+    return int(held.nsim) == sims.sizes["sim"] and store.same_attrs(held.attrs, expect)
+
+
+def spectra_current(results, group: str, maps, footprint, *, nsims: int = 100, apodization_deg: float = 5.0,
+                    noise=None) -> bool:
+    """True if ``<group>/spectra`` holds the spectra :func:`spectra` would compute."""
+    from . import report as reports
+
+    if not (Path(results) / group / "spectra" / "zarr.json").exists():
+        return False
+    footprint = reports.checked_footprint(results, group, footprint)
+    settings = reports.spectra_settings(maps, footprint, nsims, apodization_deg, noise)
+    return store.same_attrs(store.open_dataset(results, f"{group}/spectra").attrs, settings)
+
+
+def spectra(results, group: str, maps, footprint, *, nsims: int = 100, apodization_deg: float = 5.0,
+            noise=None) -> xr.Dataset:
+    """The EE spectra of the map store ``maps`` (:func:`ensemble.report.spectra`) and, with a
+    noise-only map store ``noise``, the data's γ, written to ``<group>/spectra`` unless it holds
+    them for these settings and maps already. Returns them."""
+    from . import report as reports
+
+    options = {"nsims": nsims, "apodization_deg": apodization_deg, "noise": noise}
+    if not spectra_current(results, group, maps, footprint, **options):
+        footprint = reports.checked_footprint(results, group, footprint)
+        settings = reports.spectra_settings(maps, footprint, nsims, apodization_deg, noise)
+        ds = reports.spectra(maps, footprint, nsims=nsims, apodization_deg=apodization_deg, noise=noise)
+        with store.writing(results):
+            store.write_dataset(ds.assign_attrs(jsonable(settings)), results, f"{group}/spectra")
+    return store.open_dataset(results, f"{group}/spectra").load()
+
+
+def report_current(results, group: str, out, *, maps=None, footprint=None, spectra_sims: int = 100,
+                   apodization_deg: float = 5.0, noise=None, noise_group: str | None = None,
+                   config_text: str | None = None) -> bool:
+    """True if ``out`` holds the report :func:`report` would write (with these arguments) from
+    the inference and spectra as they are now."""
+    from . import report as reports
+
+    options = {"nsims": spectra_sims, "apodization_deg": apodization_deg, "noise": noise}
+    if maps is not None and not spectra_current(results, group, maps, footprint, **options):
+        return False
+    spec = None if maps is None else spectra(results, group, maps, footprint, **options)
+    return reports.is_current(results, group, out, spectra=spec, noise_group=noise_group, config_text=config_text)

@@ -84,6 +84,8 @@ from pathlib import Path
 import numba
 import numpy as np
 
+from .conventions import default_lmax
+
 __all__ = ["pixel_window"]
 
 # Quadrature / binning parameters (see module docstring for the convergence check).
@@ -386,7 +388,7 @@ def pixel_window(
         raise ValueError(f"nside must be a positive integer, got {nside!r}")
     nside = int(nside)
     if lmax is None:
-        lmax = 3 * nside - 1
+        lmax = default_lmax(nside)
     if isinstance(lmax, bool) or int(lmax) != lmax or int(lmax) < 0:
         raise ValueError(f"lmax must be a non-negative integer, got {lmax!r}")
     lmax = int(lmax)

@@ -76,8 +76,9 @@ def kind_parts(kind: str) -> tuple[str, ...]:
 @dataclass
 class StokesMaps:
     """Q, U (and I) ``(npix,)`` float64 μK_CMB RING COSMO; ``beam``: polarization b_l or None;
-    ``bad``: pixels that were UNSEEN (set to 0) or None; ``attrs``: what was read and how, with
-    ``notes`` (list of str: the readers' assumptions and doubts, each naming its file)."""
+    ``i_beam``: intensity b_l or None; ``bad``: pixels that were UNSEEN (set to 0) or None;
+    ``attrs``: what was read and how, with ``notes`` (list of str: the readers' assumptions and
+    doubts, each naming its file)."""
 
     q: np.ndarray
     u: np.ndarray
@@ -86,6 +87,7 @@ class StokesMaps:
     beam: np.ndarray | None = None
     bad: np.ndarray | None = None
     attrs: dict = field(default_factory=dict)
+    i_beam: np.ndarray | None = None
 
 
 def _polcconv(value: str | None, where: str, attrs: dict) -> float:
@@ -145,9 +147,10 @@ def read_beam(path) -> BeamTransfer | None:
     return None
 
 
-def _gaussian(fwhm_arcmin: float, nside: int) -> np.ndarray:
-    """The spin-2 Gaussian b_l ``(4·nside + 1,)`` that replaces a file's beam."""
-    return gaussian_beam(float(fwhm_arcmin), 4 * nside, spin=2)
+def _gaussian(fwhm_arcmin: float, nside: int, spin: int = 2) -> np.ndarray:
+    """The Gaussian b_l ``(4·nside + 1,)`` that replaces a file's beam (spin 2: polarization,
+    0: intensity)."""
+    return gaussian_beam(float(fwhm_arcmin), 4 * nside, spin=spin)
 
 
 def _gaussian_name(fwhm_arcmin: float) -> str:
@@ -159,25 +162,27 @@ def read_component_map(path, *, fwhm_arcmin: float | None = None, intensity: boo
     """A component-separated map (SMICA, NILC, SEVEM, Commander; full or split) with its beam.
 
     beam: the ``POL_BEAM`` column of the beam HDU, or, if ``fwhm_arcmin`` is given, the spin-2
-    Gaussian of that FWHM up to l = 4·Nside (which then overrides the file's beam).
+    Gaussian of that FWHM up to l = 4·Nside (which then overrides the file's beam); i_beam:
+    likewise ``INT_BEAM`` or the spin-0 Gaussian.
     """
     maps = read_qu(path, intensity=intensity, allow_unseen=allow_unseen, expect_nside=expect_nside)
     if fwhm_arcmin is not None:
         maps.beam, maps.attrs["beam"] = _gaussian(fwhm_arcmin, maps.nside), _gaussian_name(fwhm_arcmin)
+        maps.i_beam = _gaussian(fwhm_arcmin, maps.nside, spin=0)
         return maps
     beam = read_beam(path)
     if beam is None:
         raise FitsFormatError(f"{path}: no beam HDU (a table with INT_BEAM and POL_BEAM columns); "
                               "pass fwhm_arcmin to use a Gaussian beam")
-    maps.beam = beam.pol_beam
+    maps.beam, maps.i_beam = beam.pol_beam, beam.int_beam
     maps.attrs["beam"] = f"POL_BEAM of {beam.source}"
     return maps
 
 
 def sum_simulation(parts: list[StokesMaps]) -> StokesMaps:
-    """The sum of the Q, U of one simulation's parts (e.g. CMB k and noise k), each with attrs
-    ``files`` and ``sim``; UNSEEN pixels of any part are UNSEEN in the sum; the parts' notes
-    are concatenated."""
+    """The sum of the Q, U (and I, if every part has it) of one simulation's parts (e.g. CMB k
+    and noise k), each with attrs ``files`` and ``sim``; UNSEEN pixels of any part are UNSEEN in
+    the sum; the parts' notes are concatenated."""
     sim = parts[0].attrs["sim"]
     files = [f for m in parts for f in m.attrs["files"]]
     if len({m.nside for m in parts}) > 1:
@@ -191,7 +196,8 @@ def sum_simulation(parts: list[StokesMaps]) -> StokesMaps:
         return out
 
     attrs = {"files": files, "sim": sim, "notes": [n for m in parts for n in m.attrs.get("notes", [])]}
-    return StokesMaps(total([m.q for m in parts]), total([m.u for m in parts]), parts[0].nside,
+    i = total([m.i for m in parts]) if all(m.i is not None for m in parts) else None
+    return StokesMaps(total([m.q for m in parts]), total([m.u for m in parts]), parts[0].nside, i=i,
                       bad=np.logical_or.reduce(bad) if bad else None, attrs=attrs)
 
 
@@ -235,9 +241,9 @@ class FFP10Simulations:
             raise KeyError(f"{self.directory}: no {self.kind} simulation {k} of {self.method!r} "
                            f"(skipped: {self.skipped})") from None
 
-    def read(self, k: int, allow_unseen: bool = False) -> StokesMaps:
-        """Q, U of simulation ``k`` (CMB + noise summed for kind 'cmb+noise')."""
-        parts = [read_qu(p, allow_unseen=allow_unseen) for p in self.paths(k)]
+    def read(self, k: int, allow_unseen: bool = False, intensity: bool = False) -> StokesMaps:
+        """Q, U (and I if ``intensity``) of simulation ``k`` (CMB + noise summed for kind 'cmb+noise')."""
+        parts = [read_qu(p, allow_unseen=allow_unseen, intensity=intensity) for p in self.paths(k)]
         for m in parts:
             m.attrs.update(files=[m.attrs["file"]], sim=int(k))
         return sum_simulation(parts)
@@ -277,8 +283,9 @@ class PlanckSource(Source):
     or ``observed_file``) and the FFP10 simulations in ``sims_dir`` (default ``data_dir``).
 
     kind: one of :data:`KINDS`; fwhm_arcmin: use a Gaussian beam instead of the file's
-    ``POL_BEAM`` (needed for splits without beam HDU); the simulations use the observed map's
-    beam. allow_unseen: UNSEEN pixels are set to 0 instead of an error.
+    ``POL_BEAM`` and ``INT_BEAM`` (needed for splits without beam HDU); the simulations use the
+    observed map's beam. allow_unseen: UNSEEN pixels are set to 0 instead of an error.
+    intensity: also read I (for T maps; each file is still read once).
     """
 
     pipeline: ClassVar[str] = ""
@@ -287,8 +294,10 @@ class PlanckSource(Source):
                                                         split="{split}")
 
     def __init__(self, data_dir=".", *, sims_dir=None, observed_file=None, split: str = "full",
-                 kind: str = KINDS[0], fwhm_arcmin: float | None = None, allow_unseen: bool = False):
+                 kind: str = KINDS[0], fwhm_arcmin: float | None = None, allow_unseen: bool = False,
+                 intensity: bool = False):
         kind_parts(kind)
+        self.intensity = intensity
         self.data_dir = Path(data_dir)
         self.sims_dir = Path(sims_dir) if sims_dir is not None else self.data_dir
         self.observed_file = Path(observed_file) if observed_file is not None else None
@@ -307,7 +316,7 @@ class PlanckSource(Source):
     def observed(self) -> StokesMaps:
         if self._observed is None:
             self._observed = read_component_map(self.observed_path(), fwhm_arcmin=self.fwhm_arcmin,
-                                                allow_unseen=self.allow_unseen)
+                                                allow_unseen=self.allow_unseen, intensity=self.intensity)
         return self._observed
 
     @property
@@ -325,7 +334,7 @@ class PlanckSource(Source):
         return self._nside
 
     def simulation(self, sim: int) -> StokesMaps:
-        maps = self.ffp10.read(sim, allow_unseen=self.allow_unseen)
+        maps = self.ffp10.read(sim, allow_unseen=self.allow_unseen, intensity=self.intensity)
         if maps.nside != self._observed_nside():
             raise ValueError(f"simulation {sim} ({maps.attrs['files']}) has Nside {maps.nside} but the observed "
                              f"map {self.observed_path()} has Nside {self._observed_nside()}")
@@ -337,10 +346,21 @@ class PlanckSource(Source):
             return _gaussian(self.fwhm_arcmin, self._observed_nside())
         if self._observed is not None:
             return self._observed.beam
+        return self._file_beam().pol_beam
+
+    def simulation_intensity_beam(self) -> np.ndarray:
+        """The observed map's intensity beam (``INT_BEAM``, or the spin-0 Gaussian of ``fwhm_arcmin``)."""
+        if self.fwhm_arcmin is not None:
+            return _gaussian(self.fwhm_arcmin, self._observed_nside(), spin=0)
+        if self._observed is not None:
+            return self._observed.i_beam
+        return self._file_beam().int_beam
+
+    def _file_beam(self) -> BeamTransfer:
         beam = read_beam(self.observed_path())
         if beam is None:
             raise ValueError(f"{self.observed_path()}: no beam HDU for the simulations; set fwhm_arcmin")
-        return beam.pol_beam
+        return beam
 
     def __getstate__(self):
         """Pickled without the cached observed maps (workers read what they need)."""

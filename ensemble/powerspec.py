@@ -48,7 +48,7 @@ import xarray as xr
 
 from . import sphere
 from .beams import gaussian_beam
-from .conventions import PIXEL_DIM
+from .conventions import PIXEL_DIM, default_lmax
 from .provenance import provenance_attrs
 
 __all__ = [
@@ -78,7 +78,7 @@ def apodize(mask: np.ndarray, fwhm_deg: float = 5.0, lmax: int | None = None, ov
 
     mask = np.asarray(mask, dtype=np.float64)
     nside = sphere.npix_to_nside(mask.size)
-    lmax = 3 * nside - 1 if lmax is None else int(lmax)
+    lmax = default_lmax(nside) if lmax is None else int(lmax)
     fine = healpy.ud_grade(mask, nside * int(oversample), order_in="RING", order_out="RING")
     alm = sphere.map2alm(fine, lmax, niter=3)
     smooth = sphere.synthesis(sphere.almxfl(alm, gaussian_beam(60.0 * fwhm_deg, lmax)), nside)
@@ -203,7 +203,7 @@ class Master:
                  nthreads: int = 1):
         self.weight = np.asarray(weight, dtype=np.float64)
         self.nside = sphere.npix_to_nside(self.weight.size)
-        self.lmax = 3 * self.nside - 1 if lmax is None else int(lmax)
+        self.lmax = default_lmax(self.nside) if lmax is None else int(lmax)
         self.bins, self.niter, self.nthreads = bins, int(niter), int(nthreads)
         n = self.lmax + 1
         ones = np.ones(n)
@@ -219,7 +219,7 @@ class Master:
             wl = np.zeros(3 * self.nside)
             wl[0] = 4 * np.pi * self.weight[0] ** 2
             return wl
-        return pseudo_cl(self.weight, lmax=3 * self.nside - 1, niter=self.niter)
+        return pseudo_cl(self.weight, lmax=default_lmax(self.nside), niter=self.niter)
 
     @cached_property
     def coupling(self) -> np.ndarray:

@@ -1,9 +1,10 @@
 """From an inferred result group to the paper's figures and headline numbers.
 
-:func:`write_report` turns ``<results>/<group>`` (its ``inference`` and ``sims`` parts) into PNG
-figures, ``summary.json`` / ``summary.txt`` (:func:`summary`) and ``tables.txt``
-(:func:`tables`); with a map store it adds the EE power spectra of the data and of a subset of
-simulations (:func:`spectra`: MASTER on the mask apodized by ``apodization_deg``). Figures and
+:func:`write_report` turns ``<results>/<group>`` (its ``inference``, ``sims`` and ``observed``
+parts) into PNG figures, ``summary.json`` / ``summary.txt`` (:func:`summary`), ``tables.txt``
+(:func:`tables`) and ``report.html`` (:func:`html_page`: one self-contained page); with
+the EE power spectra of a map store (:func:`spectra`: MASTER on the mask apodized by
+``apodization_deg``, and γ with a noise-only store) and the noise-only group, their figures. Figures and
 numbers follow the table of statistics (:data:`ensemble.statistics.STATISTICS`): every
 statistic with a p-value tail gets its figure and its rows.
 """
@@ -20,8 +21,9 @@ from . import inference, query, sphere, statistics, store
 from .conventions import default_lmax, jsonable
 
 
-def summary(result: xr.Dataset, spectra: xr.Dataset | None = None) -> dict:
-    """Headline numbers of an inference Dataset (and of the spectra, if given), JSON-able: for
+def summary(result: xr.Dataset, spectra: xr.Dataset | None = None, noise: xr.Dataset | None = None) -> dict:
+    """Headline numbers of an inference Dataset (and of the spectra and of the noise-only
+    group's inference ``noise``, if given: ``gamma``, ``D_noise_*``), JSON-able: for
     every statistic with a p-value tail, its combined p-values (``<name>_fisher_p``,
     ``<name>_calibrated_p``, ``<name>_fisher_statistic``) if combined over thresholds, and for
     a scalar one the data's value, p, the simulations' median and 68% limits (``D``, ``D_p``,
@@ -56,6 +58,13 @@ def summary(result: xr.Dataset, spectra: xr.Dataset | None = None) -> dict:
         out["spectra"] = {"n_sims": int(spectra.sizes["sim"]), "apodization_fwhm_deg": spectra.attrs.get(
             "apodization_fwhm_deg"), "fsky_w2": float(spectra.attrs["fsky_w2"]),
             "max_abs_residual": float(np.nanmax(np.abs(spectra.residual.values)))}
+        if "gamma_median" in spectra:
+            out["gamma"] = float(spectra.gamma_median)
+    if noise is not None:
+        out.update({"D_noise_p": float(noise.D.sel(result="p")),
+                    "D_noise_median_sims": float(noise.D.sel(result="median")),
+                    "D_noise_68_sims": [float(noise.D.sel(result=r)) for r in ("low", "high")],
+                    "n_noise_sims": int(noise.nsim)})
     return jsonable(out)
 
 
@@ -82,14 +91,16 @@ def _bands(nside: int, lmax: int):
     return Bins(tuple(starts), (*(starts[1:] - 1), lmax), dl=True)
 
 
-def spectra(maps_path, mask, *, nsims: int = 100, apodization_deg: float = 5.0) -> xr.Dataset:
+def spectra(maps_path, mask, *, nsims: int = 100, apodization_deg: float = 5.0, noise=None) -> xr.Dataset:
     """MASTER EE spectra (D_l bands) of the first ``nsims`` complete sims and of the observed
     map of a map store, on ``mask`` (Footprint or bool ``(npix,)``) apodized by
     ``apodization_deg``. The beam (spin 2, the store's ``fwhm_arcmin``) is removed; the bands
     cover l ≤ lmax and those up to 2·Nside are returned, where the estimator is unbiased (see
-    :mod:`ensemble.powerspec`)."""
+    :mod:`ensemble.powerspec`). noise: a noise-only map store; then the observed map's γ
+    against each of its first ``nsims`` sims (``gamma``, ``gamma_median``,
+    :func:`ensemble.powerspec.signal_to_noise_of_sum`)."""
     from .beams import gaussian_beam
-    from .powerspec import ensemble_spectra
+    from .powerspec import ensemble_spectra, signal_to_noise_of_sum
 
     observed = store.observed_map(maps_path)
     if observed is None:
@@ -103,7 +114,32 @@ def spectra(maps_path, mask, *, nsims: int = 100, apodization_deg: float = 5.0) 
     out = ensemble_spectra(sims, mask, lmax=lmax, bins=_bands(nside, lmax), bl=bl, fwhm_deg=apodization_deg,
                            data=data)
     out = out.isel(band=out.l_max.values <= 2 * nside).compute()
+    if noise is not None:
+        noise_maps = store.open_dataset(noise).maps
+        noise_maps = noise_maps.isel(sim=np.flatnonzero(store.open_dataset(noise).complete.values)[:nsims])
+        gamma = signal_to_noise_of_sum(data.sel(field="u") if "field" in data.coords else data[0],
+                                       noise_maps.isel(field=0).compute(), mask)
+        out = out.assign(gamma=gamma.gamma.rename(sim="noise_sim"), gamma_median=gamma.gamma_median)
     return out.assign_attrs(units=ds.maps.attrs.get("units", ""), maps=str(maps_path))
+
+
+def checked_footprint(results, group: str, footprint):
+    """``footprint`` (default: the full sky at the results' Nside), checked to be the results' mask."""
+    from .masks import Footprint
+
+    result = query.open_part(results, group, "sims")
+    footprint = footprint or Footprint.full_sky(int(result.attrs["nside"]))
+    _check_mask(footprint, result)
+    return footprint
+
+
+def spectra_settings(maps, footprint, nsims: int, apodization_deg: float, noise) -> dict:
+    """What the spectra of :func:`spectra` depend on, recorded with them."""
+    observed = store.observed_map(maps)
+    held = int(store.open_dataset(maps).complete.values.sum())
+    return {"spectra_maps": str(maps), "spectra_observed_sha256": observed[1]["observed_sha256"] if observed else "",
+            "spectra_sims": min(int(nsims), held), "apodization_deg": float(apodization_deg),
+            "mask_sha256": footprint.digest, "spectra_noise": str(noise or "")}
 
 
 def _check_mask(footprint, result: xr.Dataset) -> None:
@@ -133,37 +169,190 @@ def _figures(result: xr.Dataset, sims: xr.Dataset, alpha_nu: float) -> dict:
     return figures
 
 
-def write_report(results, group: str | None, out, *, maps=None, footprint=None, spectra_sims: int = 100,
-                 apodization_deg: float = 5.0, alpha_nu: float = 0.0) -> list[Path]:
-    """PNG figures, ``summary.json`` / ``summary.txt`` and ``tables.txt`` of
+def _sky_maps(observed: xr.Dataset) -> dict:
+    """``{<name>_map: axes}``: every statistic of the observed map over a HEALPix dim (f(n) over
+    the directions, local maps over patches) as a sky map; f(n) with the preferred axis."""
+    import healpy as hp
+
+    from . import plots
+
+    figures = {}
+    for name, var in observed.data_vars.items():
+        if var.ndim != 1 or observed[var.dims[0]].attrs.get("grid_name") != "healpix":
+            continue
+        stat = statistics.STATISTICS.get(name)
+        title = f"{stat.long_name if stat is not None else name} of the data"
+        ax = plots.sky_figure({title: np.asarray(var.values, dtype=np.float64)}, ncol=1)
+        if name == "f" and "axis" in observed:
+            axis = np.asarray(observed.axis.values, dtype=np.float64)
+            x, y = hp.projector.MollweideProj(xsize=800).vec2xy(np.stack([axis, -axis], axis=1))
+            ax.plot(x, y, "w*", ms=14, mec="k", label="preferred axis (both ends)")
+            ax.legend(fontsize=8, loc="lower right")
+        figures[f"{name}_map"] = ax
+    return figures
+
+
+def _noise_figure(results, noise_group: str):
+    """The D histogram of the noise-only simulations with the data's D, and their inference."""
+    from . import plots
+
+    noise = query.open_part(results, noise_group, "inference").load()
+    noise_sims = query.open_part(results, noise_group, "sims")[["D"]].load()
+    ax = plots.histogram_figure(noise, noise_sims, "D")
+    ax.set_title(f"D of {int(noise.nsim)} noise-only simulations", fontsize=9)
+    return ax, noise
+
+
+def write_report(results, group: str | None, out, *, spectra: xr.Dataset | None = None, footprint=None,
+                 alpha_nu: float = 0.0, noise_group: str | None = None, config_text: str | None = None,
+                 stores: dict | None = None) -> list[Path]:
+    """PNG figures, ``summary.json`` / ``summary.txt``, ``tables.txt`` and ``report.html`` of
     ``results``/``group`` in ``out``.
 
-    Needs ``<group>/inference`` and every sim measured. maps: a map store for the power
-    spectra (skipped if None); footprint: its mask (default: full sky), which must be the
-    results' mask; alpha_nu: the threshold of the Beta-fit figure. Returns the paths written."""
+    Needs ``<group>/inference`` and every sim measured. spectra: from :func:`spectra` (their
+    figure); footprint: the mask (its figure); noise_group: a group of noise-only simulations
+    measured alike (their D histogram); config_text: the resolved config; stores: ``{label:
+    map store}`` whose provenance the page lists; alpha_nu: the threshold of the Beta-fit
+    figure. Returns the paths written."""
     from . import plots
-    from .masks import Footprint
 
     group = query.resolve_group(results, group)
     result = query.open_part(results, group, "inference").load()
+    observed = query.open_part(results, group, "observed").load()
     sims = query.open_part(results, group, "sims")
     inference.require_complete(sims)
     sims = sims[[s.name for s in statistics.inferred() if s.name in sims.data_vars]].load()
     out = Path(out)
-    figures = _figures(result, sims, alpha_nu)
-    spec = None
-    if maps is not None:
-        footprint = footprint or Footprint.full_sky(int(result.attrs["nside"]))
-        _check_mask(footprint, result)
-        spec = spectra(maps, footprint, nsims=spectra_sims, apodization_deg=apodization_deg)
-        figures["spectra"] = plots.spectra_figure(spec)
+    (out / "report.html").unlink(missing_ok=True)  # written last: a report cut short is not current
+    figures = {**_figures(result, sims, alpha_nu), **_sky_maps(observed)}
+    noise = None
+    if noise_group is not None:
+        figures["D_noise"], noise = _noise_figure(results, noise_group)
+    if spectra is not None:
+        figures["spectra"] = plots.spectra_figure(spectra)
     if footprint is not None:
         title = f"mask {footprint.name}: f_sky = {footprint.fsky:.3f}"
         figures["mask"] = plots.sky_figure({title: footprint.mask.astype(np.float64)}, ncol=1)
     written = [plots.save(ax, out / f"{name}.png") for name, ax in figures.items()]
-    numbers = summary(result, spec)
+    numbers = summary(result, spectra, noise)
+    inputs = {"inference": dict(result.attrs),
+              **({"noise-only inference": dict(noise.attrs)} if noise is not None else {}),
+              **{label: store.open_dataset(path).attrs for label, path in (stores or {}).items()}}
     texts = {"summary.json": json.dumps(numbers, indent=1) + "\n", "summary.txt": _summary_text(numbers),
-             "tables.txt": tables(result)}
+             "tables.txt": tables(result), **({"config.yaml": config_text} if config_text else {}),
+             "report.html": html_page(f"{results}/{group}", numbers, result, written, config_text, inputs)}
     for name, text in texts.items():
         (out / name).write_text(text)
     return [*written, *(out / name for name in texts)]
+
+
+def is_current(results, group: str, out, *, spectra: xr.Dataset | None = None, noise_group: str | None = None,
+               config_text: str | None = None) -> bool:
+    """True if ``out`` holds the report of ``results``/``group`` as it is now: its page, and
+    its summary and config equal to those the inputs give."""
+    out = Path(out)
+    if not all((out / name).exists() for name in ("report.html", "summary.json")):
+        return False
+    noise = None if noise_group is None else query.open_part(results, noise_group, "inference").load()
+    numbers = summary(query.open_part(results, group, "inference").load(), spectra, noise)
+    held_config = (out / "config.yaml").read_text() if (out / "config.yaml").exists() else None
+    return json.loads((out / "summary.json").read_text()) == numbers and held_config == config_text
+
+
+# --- the page -----------------------------------------------------------------------------------
+
+HEADLINE = (("alpha_fisher_p", "α Fisher p"), ("alpha_calibrated_p", "α calibrated p"), ("D", "D"),
+            ("D_p", "D p"), ("D_median_sims", "D: simulations' median"), ("gamma", "γ (signal / noise)"),
+            ("D_noise_median_sims", "D: noise-only simulations' median"), ("D_noise_p", "D p against noise only"),
+            ("n_sims", "N sims"), ("mask", "mask"), ("fsky", "f_sky"), ("nside", "Nside"))
+
+STYLE = """body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}
+table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:2px 8px;text-align:right}
+th{background:#eee}td.k{text-align:left}figure{display:inline-block;vertical-align:top;margin:0.5em;width:520px}
+img{max-width:520px}
+pre{background:#f6f6f6;padding:1em;overflow-x:auto;font-size:12px}"""
+
+
+def _cell(value) -> str:
+    import html
+
+    if isinstance(value, float):
+        return f"{value:.5g}"
+    return html.escape(json.dumps(value) if isinstance(value, (list, dict)) else str(value))
+
+
+def _table(head, rows, keys: bool = False) -> str:
+    """An HTML table of ``rows`` under the column names ``head`` (left-aligned if ``keys``)."""
+    td = "<td class=k>" if keys else "<td>"
+    header = "<tr>" + "".join(f"<th>{_cell(h)}</th>" for h in head) + "</tr>" if head else ""
+    return f"<table>{header}" + "".join("<tr>" + "".join(f"{td}{_cell(v)}</td>" for v in row) + "</tr>"
+                                        for row in rows) + "</table>"
+
+
+def _threshold_table(result: xr.Dataset, name: str) -> str:
+    """A statistic per threshold: value, the simulations' median and 68% limits, p."""
+    values = result[name].transpose("nu", "result")
+    rows = ([float(nu), *map(float, row)] for nu, row in zip(values.nu.values, values.values))
+    return f"<h3>{name}</h3>" + _table(["ν", *values.result.values.tolist()], rows)
+
+
+CAPTIONS = {
+    "alpha": "α per threshold: the data against the simulations' median and 68% limits",
+    "alpha_correlation": "correlation of α between thresholds over the simulations",
+    "alpha_distribution": "α at one threshold over the simulations, with the fitted Beta density",
+    "trace": "tr W1 per threshold: the data against the simulations",
+    "D": "D over the simulations, the data's dashed",
+    "D_noise": "D over the noise-only simulations, the data's dashed",
+    "f_map": "D's f(n) of the data over directions, with the preferred axis",
+    "spectra": "EE bandpowers of the data and the simulations (MASTER), and the residual",
+    "mask": "the mask",
+}
+"""Captions of the figures in the page (others are captioned by their names)."""
+
+
+def _images(paths) -> str:
+    """The PNG figures ``paths`` embedded as data URIs, with their captions."""
+    import base64
+    import html
+
+    return "".join(f'<figure><img alt="{p.stem}" src="data:image/png;base64,'
+                   f'{base64.b64encode(p.read_bytes()).decode()}"><figcaption>'
+                   f"{html.escape(CAPTIONS.get(p.stem, p.stem.replace('_', ' ')))}</figcaption></figure>"
+                   for p in paths)
+
+
+def page(title: str, sections: dict) -> str:
+    """One self-contained HTML page (no network: figures are data URIs) of ``{heading: html}``."""
+    import html
+
+    body = "".join(f"<h2>{html.escape(heading)}</h2>{content}" for heading, content in sections.items() if content)
+    return (f"<!DOCTYPE html><html lang=en><head><meta charset=utf-8><title>{html.escape(title)}</title>"
+            f"<style>{STYLE}</style></head><body><h1>{html.escape(title)}</h1>{body}</body></html>\n")
+
+
+def html_page(title: str, numbers: dict, result: xr.Dataset, figures: list[Path], config_text: str | None,
+              inputs: dict) -> str:
+    """The report's page: the headline numbers, every per-threshold table, every figure, the
+    resolved config and the provenance of every input (``{label: attrs}``)."""
+    import html
+
+    return page(title, {
+        "Headline numbers": _table((), ((label, numbers[key]) for key, label in HEADLINE if key in numbers), keys=True),
+        "Per threshold": "".join(_threshold_table(result, s.name) for s in statistics.inferred()
+                                 if s.name in result.data_vars and "nu" in result[s.name].dims),
+        "Figures": _images(figures),
+        "Configuration": f"<pre>{html.escape(config_text)}</pre>" if config_text else "",
+        "Provenance of the inputs": "".join(f"<h3>{html.escape(label)}</h3>" + _table((), sorted(attrs.items()), True)
+                                            for label, attrs in inputs.items())})
+
+
+def write_sensitivity_page(out, summary: dict) -> Path:
+    """``report.html`` of the sensitivity study in ``out``: its numbers per γ and its figures."""
+    out = Path(out)
+    rows = summary["rows"]
+    numbers = _table(list(rows[0]), (r.values() for r in rows))
+    study = _table((), ((k, v) for k, v in summary.items() if k != "rows"), keys=True)
+    path = out / "report.html"
+    path.write_text(page(f"sensitivity study: {summary['signal']}",
+                         {"Per noise level": numbers, "Figures": _images(sorted(out.glob("*.png"))), "Study": study}))
+    return path

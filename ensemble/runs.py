@@ -74,7 +74,7 @@ def measured_ensemble(cfg: RunConfig):
     """The ensemble the measure section measures: a map store, or the generator streamed."""
     path = measured_store(cfg)
     if path is not None:
-        return MapStore(path)
+        return MapStore(path, cfg.measure.sims.ids() if cfg.measure.sims else None)
     sims = cfg.measure.sims or (cfg.simulate.sims if cfg.simulate else None)
     if sims is None:
         raise ValueError("measure: source stream needs measure.sims (or a simulate section)")
@@ -103,3 +103,115 @@ def prepared_ensembles(cfg: RunConfig) -> dict:
 def recorded(cfg: RunConfig, *sections: str) -> dict:
     """The config sections a step depends on, as recorded (hashed) with its outputs."""
     return cfg.model_dump(mode="json", include=set(sections))
+
+
+def report_dir(cfg: RunConfig) -> Path:
+    """Where the report of the measure section goes: ``report.out``, else ``<results>-report/<group>``."""
+    results = Path(cfg.measure.results)
+    return Path(cfg.report.out or results.with_name(f"{results.stem}-report") / cfg.measure.group)
+
+
+def resolved_path(cfg: RunConfig) -> Path:
+    """Where a run writes its resolved config: beside its results (``<results>.config.yaml``),
+    else beside its first map store."""
+    first = (cfg.measure.results if cfg.measure is not None else
+             cfg.simulate.store if cfg.simulate is not None else next(iter(cfg.ingest.stores.values())))
+    return Path(first).with_name(f"{Path(first).stem}.config.yaml")
+
+
+def spectra_maps(cfg: RunConfig) -> Path | None:
+    """The map store of the EE spectra: ``report.maps``, else the measured store (None when streamed)."""
+    return cfg.report.maps or measured_store(cfg)
+
+
+def _said(what: str, fn, *args, **kwargs):
+    """An action that calls ``fn(*args, **kwargs)`` and says ``what``."""
+    def action() -> str:
+        fn(*args, **kwargs)
+        return what
+
+    return action
+
+
+def _chunks(what: str, fn, *args, **kwargs):
+    """An action that calls a store step and says how many chunks it wrote (None: none)."""
+    def action() -> str | None:
+        n = len(fn(*args, **kwargs))
+        return f"{what} {n} chunks" if n else None
+
+    return action
+
+
+def _map_tasks(cfg: RunConfig, executor) -> list:
+    """simulate (unless the measurement streams) and ingest."""
+    from . import pipeline
+    from .pipeline import Task
+
+    out = []
+    if cfg.simulate is not None and (cfg.measure is None or cfg.measure.source == "store"):
+        sim = cfg.simulate
+        out.append(Task("simulate", str(sim.store), lambda: _chunks(
+            "wrote", pipeline.simulate, generated(cfg, sim.sims.ids()), sim.store, chunk_size=sim.chunk_size,
+            executor=executor, config=recorded(cfg, "generator", "simulate"))()))
+    if cfg.ingest is not None:
+        ing = cfg.ingest
+
+        def ingest() -> str | None:
+            done = pipeline.ingest(prepared_ensembles(cfg), ing.stores, ing.ids(), skip_bad_files=ing.skip_bad_files,
+                                   executor=executor, config=recorded(cfg, "source", "ingest"))
+            n = sum(len(r.prepared) for r in done)
+            return f"prepared {n} sims" if n else None
+
+        out.append(Task("ingest", ", ".join(map(str, ing.stores.values())), ingest))
+    return out
+
+
+def _result_tasks(cfg: RunConfig, executor) -> list:
+    """measure and infer of the group and of the noise-only group; the spectra; the report."""
+    from . import pipeline
+    from .config import dump_config
+    from .pipeline import Task
+
+    m, rep, out = cfg.measure, cfg.report, []
+    ensembles = {m.group: lambda: measured_ensemble(cfg)}
+    if m.noise_store is not None:
+        ensembles[m.noise_group] = lambda: MapStore(m.noise_store)
+    for group, ensemble in ensembles.items():
+        def measure(group=group, ensemble=ensemble) -> str | None:
+            ens = ensemble()
+            return _chunks("measured", pipeline.measure, ens, m.results, spec(m, ens.nside), group=group,
+                           chunk_size=m.chunk_size, executor=executor, config=recorded(cfg, "generator", "measure"))()
+
+        out.append(Task("measure", f"{m.results}/{group}", measure))
+    options = cfg.infer.model_dump()
+    for group in ensembles:
+        out.append(Task("infer", f"{m.results}/{group}",
+                        _said("inferred", pipeline.infer, m.results, group, **options,
+                              config=recorded(cfg, "generator", "measure", "infer")),
+                        lambda group=group: pipeline.inference_current(m.results, group, options)))
+    maps = spectra_maps(cfg)
+
+    def mask():
+        return footprint(m.mask, MapStore(maps).nside if maps is not None else cfg.generator.nside)
+
+    spectra = {"nsims": rep.spectra_sims, "apodization_deg": rep.apodization_deg, "noise": m.noise_store}
+    if maps is not None:
+        out.append(Task("spectra", f"{m.results}/{m.group}/spectra",
+                        lambda: _said("computed", pipeline.spectra, m.results, m.group, maps, mask(), **spectra)(),
+                        lambda: pipeline.spectra_current(m.results, m.group, maps, mask(), **spectra)))
+    where = (m.results, m.group, report_dir(cfg))
+    shown = {"maps": maps, "spectra_sims": rep.spectra_sims, "apodization_deg": rep.apodization_deg,
+             "noise": m.noise_store, "noise_group": m.noise_group if m.noise_store is not None else None,
+             "config_text": dump_config(cfg)}
+    out.append(Task("report", str(report_dir(cfg) / "report.html"),
+                    lambda: _said("written", pipeline.report, *where, footprint=mask(), alpha_nu=rep.alpha_nu,
+                                  infer_options=options, **shown)(),
+                    lambda: pipeline.report_current(*where, footprint=mask(), **shown)))
+    return out
+
+
+def tasks(cfg: RunConfig, executor) -> list:
+    """The :class:`~ensemble.pipeline.Task` list of a whole run of ``cfg`` on ``executor``, in
+    the order of :data:`~ensemble.pipeline.STEPS`. Objects that need the outputs of earlier
+    steps (map stores, masks at their Nside) are built when their task runs."""
+    return _map_tasks(cfg, executor) + (_result_tasks(cfg, executor) if cfg.measure is not None else [])

@@ -22,6 +22,7 @@ import numpy as np
 import xarray as xr
 
 from . import beams, generators, inference, powerspec, sphere, statistics
+from .conventions import default_lmax
 from .ensembles import Generated
 from .masks import Footprint
 from .measurement import MeasurementSpec, measured
@@ -45,7 +46,7 @@ def synthetic_dust_alm(nside: int, rng: np.random.Generator, anisotropy: float =
     At the default (Nside 128, 1°, quietest 60% of Nside-16 superpixels, 33 thresholds, 200 SI
     simulations): D = 1.23, 1.17, 1.10, 1.05 and Fisher α p = 2e-7, 3e-6, 3e-4, 1e-2 for
     γ = ∞, 2, 1, 0.5 (the paper's dust template: α p = 2e-4 at γ = 1, D = 1.64 without noise)."""
-    lmax = 3 * nside - 1
+    lmax = default_lmax(nside)
     ell = np.arange(lmax + 1, dtype=np.float64)
     cl = np.where(ell >= 2, np.maximum(ell, 1.0) ** slope, 0.0)
     alm = generators.planted_anisotropy(generators.gaussian_alm(cl, rng), anisotropy)

@@ -1,9 +1,9 @@
 """Sources of maps: a small base class, the prepared ensemble of a source, a synthetic source
 and the entry-point registry.
 
-A :class:`Source` hands out full-sky Q, U maps (RING, μK_CMB, COSMO, as
-:class:`ensemble.planck.StokesMaps` with their beam): the observed map and simulations by
-integer id. :meth:`Source.prepared` wraps it with a
+A :class:`Source` hands out full-sky Q, U (and, built to read it, I) maps (RING, μK_CMB,
+COSMO, as :class:`ensemble.planck.StokesMaps` with their beams): the observed map and
+simulations by integer id. :meth:`Source.prepared` wraps it with a
 :class:`~ensemble.prepare.PreparationConfig` into a :class:`PreparedEnsemble`, which prepares
 the observed map and every simulation by the same function and is an ensemble
 (:class:`ensemble.ensembles.Ensemble`: ``nside``, ``lmax``, ``sims``, ``attrs``,
@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 
 from .beams import gaussian_beam
-from .prepare import PreparationConfig, prepare_e
+from .prepare import PreparationConfig, prepare_map
 
 if TYPE_CHECKING:
     from .planck import StokesMaps
@@ -65,6 +65,10 @@ class Source:
         """Polarization b_l of the simulations (default: the observed map's)."""
         return self.observed().beam
 
+    def simulation_intensity_beam(self) -> np.ndarray:
+        """Intensity b_l of the simulations (default: the observed map's ``i_beam``)."""
+        return self.observed().i_beam
+
     def attrs(self) -> dict:
         """What sets the maps (the same for every call): the source's name and configuration."""
         return {"source": self.name}
@@ -79,11 +83,14 @@ class Source:
 
 
 class PreparedEnsemble:
-    """Prepared E maps ``(3, npix_out)`` [E, ∂θE, ∂φE/sinθ] (μK, per radian) of a source's
-    observed map and simulations, all through :func:`ensemble.prepare.prepare_e` with one config.
+    """Prepared maps ``(nf, npix_out)`` of ``config.field`` (T, E or B) [u, ∂θu, ∂φu/sinθ, …]
+    (μK, per radian) of a source's observed map and simulations, all through
+    :func:`ensemble.prepare.prepare_map` with one config.
 
     An ensemble (:class:`ensemble.ensembles.Ensemble`): ``nside``, ``lmax``, ``sims`` (the
-    source's simulation ids), :meth:`attrs`, :meth:`draw_batch`, :meth:`observed`."""
+    source's simulation ids), :meth:`attrs`, :meth:`draw_batch`, :meth:`observed`. Ensembles
+    of one source and kind with other fields (T, E, B) share each read in
+    :func:`ensemble.pipeline.ingest`."""
 
     units: ClassVar[str] = "uK"
 
@@ -91,6 +98,11 @@ class PreparedEnsemble:
         self.source, self.config = source, config
         self.nside, self.lmax = config.nside_out, config.ell_max
         self._sim_beam = None
+
+    @property
+    def kind(self) -> str | None:
+        """The kind of simulation the source reads (its ``kind``, e.g. ``"cmb+noise"``), or None."""
+        return getattr(self.source, "kind", None)
 
     @property
     def sims(self) -> np.ndarray:
@@ -102,27 +114,31 @@ class PreparedEnsemble:
         return {**self.source.attrs(), **self.config.attrs(), "units": self.units}
 
     def prepare(self, maps: StokesMaps) -> np.ndarray:
-        """The prepared map ``(3, npix_out)`` of ``maps`` read from the source (their beam, else
-        the simulations')."""
-        if maps.beam is None and self._sim_beam is None:
-            self._sim_beam = self.source.simulation_beam()
-        return prepare_e(maps.q, maps.u, beam_in=self._sim_beam if maps.beam is None else maps.beam,
-                         nside_in=maps.nside, config=self.config)
+        """The prepared map ``(nf, npix_out)`` of ``maps`` read from the source (their beam of
+        the field, else the simulations')."""
+        temperature = self.config.field == "T"
+        beam = maps.i_beam if temperature else maps.beam
+        if beam is None:
+            if self._sim_beam is None:
+                self._sim_beam = (self.source.simulation_intensity_beam() if temperature
+                                  else self.source.simulation_beam())
+            beam = self._sim_beam
+        return prepare_map(maps.i, maps.q, maps.u, beam_in=beam, nside_in=maps.nside, config=self.config)
 
     def observed(self) -> tuple[np.ndarray, dict]:
-        """The prepared observed map ``(3, npix_out)`` float64 and the attrs of what was read
+        """The prepared observed map ``(nf, npix_out)`` float64 and the attrs of what was read
         (file, beam, polcconv, …, and ``notes``: the readers' assumptions and doubts)."""
         maps = self.source.observed()
         return self.prepare(maps), {**maps.attrs, "notes": list(maps.attrs.get("notes", []))}
 
     def draw(self, sim: int) -> np.ndarray:
-        """The prepared simulation ``sim`` ``(3, npix_out)`` float64."""
+        """The prepared simulation ``sim`` ``(nf, npix_out)`` float64."""
         return self.prepare(self.source.simulation(int(sim)))
 
     def draw_batch(self, ids, dtype=np.float64) -> np.ndarray:
-        """Prepared simulations ``(len(ids), 3, npix_out)`` in ``dtype``, written into one array."""
+        """Prepared simulations ``(len(ids), nf, npix_out)`` in ``dtype``, written into one array."""
         ids = list(ids)
-        out = np.empty((len(ids), 3, 12 * self.nside**2), dtype=dtype)
+        out = np.empty((len(ids), len(self.config.fields), 12 * self.nside**2), dtype=dtype)
         for k, sim in enumerate(ids):
             out[k] = self.draw(sim)
         return out
@@ -132,25 +148,30 @@ class SyntheticSource(Source):
     """Gaussian ΛCDM skies with a Gaussian beam and white noise from the project's generators
     (:func:`ensemble.lookalike.sky_iqu`, :func:`~ensemble.lookalike.white_noise`), at
     ``nside``; simulation k: sky ``default_rng([root_seed, 1, k])`` + noise
-    ``default_rng([root_seed, 2, 0, k])``; observed: streams 0 and 3."""
+    ``default_rng([root_seed, 2, 0, k])`` (Q, U; I: ``[root_seed, 2, 0, k, 1]``); observed:
+    streams 0 and 3. intensity: also hand out I."""
 
     name = "synthetic"
-    description = "Gaussian LCDM Q/U skies + white noise from the project's generators"
+    description = "Gaussian LCDM I/Q/U skies + white noise from the project's generators"
 
     def __init__(self, nside: int = 256, nsims: int = 100, root_seed: int = 0, fwhm_arcmin: float = 5.0,
-                 noise_uk_arcmin: float = 40.0):
+                 noise_uk_arcmin: float = 40.0, intensity: bool = False):
         self.nside, self.nsims, self.root_seed = int(nside), int(nsims), int(root_seed)
         self.fwhm_arcmin, self.noise_uk_arcmin = float(fwhm_arcmin), float(noise_uk_arcmin)
+        self.intensity = intensity
         self.beam = gaussian_beam(self.fwhm_arcmin, 4 * self.nside, spin=2)
+        self.i_beam = gaussian_beam(self.fwhm_arcmin, 4 * self.nside, spin=0)
 
     def _maps(self, sky_seed, noise_seed, sim) -> StokesMaps:
         from .lookalike import sky_iqu, white_noise
         from .planck import StokesMaps
 
         rng = np.random.default_rng
-        qu = (sky_iqu(self.nside, rng([self.root_seed, *sky_seed]), fwhm_arcmin=self.fwhm_arcmin)[1:]
-              + white_noise(self.nside, rng([self.root_seed, *noise_seed]), self.noise_uk_arcmin, nmaps=2))
-        return StokesMaps(qu[0], qu[1], self.nside, beam=self.beam, attrs={"sim": sim})
+        sky = sky_iqu(self.nside, rng([self.root_seed, *sky_seed]), fwhm_arcmin=self.fwhm_arcmin)
+        qu = sky[1:] + white_noise(self.nside, rng([self.root_seed, *noise_seed]), self.noise_uk_arcmin, nmaps=2)
+        i = (sky[0] + white_noise(self.nside, rng([self.root_seed, *noise_seed, 1]), self.noise_uk_arcmin, nmaps=1)[0]
+             if self.intensity else None)
+        return StokesMaps(qu[0], qu[1], self.nside, i=i, beam=self.beam, i_beam=self.i_beam, attrs={"sim": sim})
 
     def observed(self) -> StokesMaps:
         return self._maps((0,), (3,), None)

@@ -1,5 +1,5 @@
 """Angular power spectra from text files, the embedded Planck 2018 ΛCDM model, and the ΛCDM
-E-mode generator built from it.
+T, E and B generators built from it.
 
 File layout read by :func:`load_spectrum`: whitespace-separated columns, one row per
 multipole, the first column the multipole ``L`` (consecutive integers). Column names come
@@ -125,28 +125,40 @@ def planck2018_lcdm(column: str = "EE", lmax: int | None = None) -> np.ndarray:
 
 
 def lcdm_e_generator(nside: int = 128, fwhm_arcmin: float = 60.0, root_seed: int = 0,
-                     pixwin: bool = False) -> GaussianSI:
-    """SI Gaussian E maps (μK) of the Planck 2018 ΛCDM EE spectrum, smoothed by a Gaussian beam
-    (spin-2 b_l) and, if ``pixwin``, by the scalar pixel window of ``nside`` (the E map is a
-    scalar field sampled on that grid); lmax 3·nside − 1."""
+                     pixwin: bool = False, field: str = "E", second_derivatives: bool = False) -> GaussianSI:
+    """SI Gaussian maps (μK) of the Planck 2018 ΛCDM spectrum of ``field`` (T: TT, E: EE, B: BB),
+    smoothed by a Gaussian beam (spin 0 for T, spin 2 for E and B, as the preparation smooths
+    them) and, if ``pixwin``, by the scalar pixel window of ``nside`` (the map is a scalar field
+    sampled on that grid); lmax 3·nside − 1; ``second_derivatives``: also u_;θθ, u_;φφ, u_;θφ."""
     lmax = 3 * int(nside) - 1
-    bl = gaussian_beam(fwhm_arcmin, lmax, spin=2)
+    bl = gaussian_beam(fwhm_arcmin, lmax, spin=beam_spin(field))
     if pixwin:
         from .pixwin import pixel_window
 
         bl = bl * pixel_window(nside, lmax)
-    name = f"planck2018-lcdm-EE fwhm={fwhm_arcmin:g}' pixwin={bool(pixwin)}"
-    return GaussianSI(planck2018_lcdm("EE", lmax), nside, root_seed=root_seed, bl=bl, name=name, units="uK")
+    name = f"planck2018-lcdm-{field * 2} fwhm={fwhm_arcmin:g}' pixwin={bool(pixwin)}"
+    return GaussianSI(planck2018_lcdm(field * 2, lmax), nside, root_seed=root_seed, bl=bl, name=name, units="uK",
+                      field=field, second_derivatives=second_derivatives)
 
 
-def _spectrum_and_transfer(nside: int, lmax: int | None, fwhm_arcmin: float, pixwin: bool, spectrum: str):
-    """C_l of ``spectrum`` (toy: dimensionless, planck2018: μK²), the transfer (spin-2 beam ×
-    pixel window) and the default units, for lmax (default 3·nside − 1)."""
+def beam_spin(field: str) -> int:
+    """The spin of the Gaussian beam of a map of ``field``: 0 for T, 2 for E and B."""
+    return 0 if field == "T" else 2
+
+
+def _spectrum_and_transfer(nside: int, lmax: int | None, fwhm_arcmin: float, pixwin: bool, spectrum: str,
+                           field: str):
+    """C_l of ``spectrum`` (toy: dimensionless, planck2018: μK², the ``field`` column), the
+    transfer (beam of :func:`beam_spin` × pixel window) and the default units, for lmax
+    (default 3·nside − 1)."""
     lmax = 3 * int(nside) - 1 if lmax is None else int(lmax)
     if spectrum not in ("toy", "planck2018"):
         raise ValueError(f"spectrum {spectrum!r}: expected toy or planck2018")
-    cl, units = (toy_spectrum(lmax), "dimensionless") if spectrum == "toy" else (planck2018_lcdm("EE", lmax), "uK")
-    bl = gaussian_beam(fwhm_arcmin, lmax, spin=2)
+    if spectrum == "toy":
+        cl, units = toy_spectrum(lmax), "dimensionless"
+    else:
+        cl, units = planck2018_lcdm(field * 2, lmax), "uK"
+    bl = gaussian_beam(fwhm_arcmin, lmax, spin=beam_spin(field))
     if pixwin:
         from .pixwin import pixel_window
 
@@ -155,25 +167,29 @@ def _spectrum_and_transfer(nside: int, lmax: int | None, fwhm_arcmin: float, pix
 
 
 def gaussian_si(*, nside: int, lmax: int | None = None, fwhm_arcmin: float = 0.0, pixwin: bool = False,
-                root_seed: int = 0, spectrum: str = "toy", units: str | None = None) -> GaussianSI:
-    """The ``gaussian-si`` generator of the registry: SI maps of the toy or Planck 2018 EE spectrum."""
-    cl, bl, lmax, default_units = _spectrum_and_transfer(nside, lmax, fwhm_arcmin, pixwin, spectrum)
-    return GaussianSI(cl, nside, root_seed=root_seed, bl=bl, lmax=lmax, name=spectrum, units=units or default_units)
+                root_seed: int = 0, spectrum: str = "toy", units: str | None = None, field: str = "E",
+                second_derivatives: bool = False) -> GaussianSI:
+    """The ``gaussian-si`` generator of the registry: SI maps of the toy spectrum or the Planck
+    2018 spectrum of ``field`` (T, E or B)."""
+    cl, bl, lmax, default_units = _spectrum_and_transfer(nside, lmax, fwhm_arcmin, pixwin, spectrum, field)
+    return GaussianSI(cl, nside, root_seed=root_seed, bl=bl, lmax=lmax, name=spectrum, units=units or default_units,
+                      field=field, second_derivatives=second_derivatives)
 
 
 def planted(*, nside: int, lmax: int | None = None, fwhm_arcmin: float = 0.0, pixwin: bool = False,
             root_seed: int = 0, spectrum: str = "toy", units: str | None = None,
-            strength: float = 1.0) -> PlantedAnisotropy:
+            strength: float = 1.0, field: str = "E", second_derivatives: bool = False) -> PlantedAnisotropy:
     """The ``planted`` generator of the registry: :func:`gaussian_si` maps with a planted
     anisotropy of ``strength`` (same C_l)."""
-    cl, bl, lmax, default_units = _spectrum_and_transfer(nside, lmax, fwhm_arcmin, pixwin, spectrum)
+    cl, bl, lmax, default_units = _spectrum_and_transfer(nside, lmax, fwhm_arcmin, pixwin, spectrum, field)
     return PlantedAnisotropy(cl, nside, strength, root_seed=root_seed, bl=bl, lmax=lmax, name=spectrum,
-                             units=units or default_units)
+                             units=units or default_units, field=field, second_derivatives=second_derivatives)
 
 
 def lcdm(*, nside: int, lmax: int | None = None, fwhm_arcmin: float = 60.0, pixwin: bool = False,
-         root_seed: int = 0, spectrum: str = "planck2018", units: str | None = None) -> GaussianSI:
+         root_seed: int = 0, spectrum: str = "planck2018", units: str | None = None, field: str = "E",
+         second_derivatives: bool = False) -> GaussianSI:
     """The ``lcdm`` generator of the registry: :func:`lcdm_e_generator` (lmax 3·nside − 1)."""
     if lmax is not None and lmax != 3 * int(nside) - 1:
         raise ValueError(f"generator 'lcdm': lmax is 3*nside-1 = {3 * int(nside) - 1}, got lmax {lmax}")
-    return lcdm_e_generator(nside, fwhm_arcmin, root_seed, pixwin)
+    return lcdm_e_generator(nside, fwhm_arcmin, root_seed, pixwin, field, second_derivatives)

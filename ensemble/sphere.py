@@ -3,7 +3,9 @@
 
 Conventions: θ is colatitude, φ longitude; alms are healpy-ordered (m-major, ``m ≤ l``),
 complex128, ``lmax == mmax``. Derivatives follow ``healpy.alm2map_der1``:
-``u_;θ = ∂u/∂θ`` and ``u_;φ = (1/sinθ) ∂u/∂φ``.
+``u_;θ = ∂u/∂θ`` and ``u_;φ = (1/sinθ) ∂u/∂φ``; second derivatives are the covariant ones in
+the orthonormal (e_θ, e_φ) frame: ``u_;θθ = ∂θ²u``, ``u_;φφ = ∂φ²u/sin²θ + cotθ ∂θu``,
+``u_;θφ = (∂θ∂φu − cotθ ∂φu)/sinθ``.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ __all__ = [
     "almxfl",
     "synthesis",
     "synthesis_with_derivatives",
+    "second_derivatives",
     "map2alm",
     "rotate_alm",
     "pixel_vectors",
@@ -116,13 +119,37 @@ def _inverse_sin_theta(nside: int) -> np.ndarray:
     return np.repeat(1.0 / np.sin(info["theta"]), info["nphi"].astype(np.int64))
 
 
-def synthesis_with_derivatives(
-    alm: np.ndarray, nside: int, nthreads: int = 1, dtype=np.float64
-) -> np.ndarray:
-    """Field and first derivatives from scalar alms.
+@lru_cache(maxsize=8)
+def _second_derivative_coefficients(lmax: int) -> tuple[np.ndarray, np.ndarray]:
+    """−l(l+1) (the Laplacian) and −√((l−1)l(l+1)(l+2)) (ð², as the E alms of a spin-2
+    synthesis whose Q, U are u_;θθ − u_;φφ and 2u_;θφ) for every alm index."""
+    ls = alm_ls(lmax).astype(np.float64)
+    return -ls * (ls + 1), -np.sqrt(np.maximum((ls - 1) * ls * (ls + 1) * (ls + 2), 0.0))
 
-    alm: ``(nalm,)`` or ``(nsim, nalm)``; returns ``(3, npix)`` or ``(nsim, 3, npix)`` holding
-    ``u, ∂u/∂θ, (1/sinθ) ∂u/∂φ`` (per radian) in ``dtype``. One ducc0 call synthesises three
+
+def second_derivatives(alm: np.ndarray, nside: int, out: np.ndarray, nthreads: int = 1) -> None:
+    """Write ``u_;θθ, u_;φφ, u_;θφ`` (per radian²) of scalar alms ``(nalm,)`` into ``out (3,
+    npix)``: one scalar synthesis of the Laplacian and one spin-2 synthesis of ð²u =
+    (u_;θθ − u_;φφ) + 2i u_;θφ, both at the alms' lmax."""
+    lmax = alm_lmax(alm.size)
+    laplacian, eth2 = _second_derivative_coefficients(lmax)
+    geom = ring_info(nside)
+    lap = ducc0.sht.synthesis(alm=(alm * laplacian)[None], lmax=lmax, spin=0, nthreads=nthreads, **geom)[0]
+    qu = ducc0.sht.synthesis(alm=np.stack([alm * eth2, np.zeros_like(alm)]), lmax=lmax, spin=2, nthreads=nthreads,
+                             **geom)
+    out[0] = 0.5 * (lap + qu[0])
+    out[1] = 0.5 * (lap - qu[0])
+    out[2] = 0.5 * qu[1]
+
+
+def synthesis_with_derivatives(
+    alm: np.ndarray, nside: int, nthreads: int = 1, dtype=np.float64, second: bool = False
+) -> np.ndarray:
+    """Field and first (and, if ``second``, second) derivatives from scalar alms.
+
+    alm: ``(nalm,)`` or ``(nsim, nalm)``; returns ``(nf, npix)`` or ``(nsim, nf, npix)`` holding
+    ``u, ∂u/∂θ, (1/sinθ) ∂u/∂φ`` (per radian; nf = 3) and, if ``second``, ``u_;θθ, u_;φφ,
+    u_;θφ`` (nf = 6, :func:`second_derivatives`) in ``dtype``. One ducc0 call synthesises three
     scalar fields at lmax + 1, u, sinθ ∂θu (alms from the recurrence) and ∂φu (alms i·m·a_lm),
     then divides the last two by sinθ: 1.2x faster than a scalar plus a spin-1 transform.
     """
@@ -131,7 +158,7 @@ def synthesis_with_derivatives(
     from_lower, from_upper, positions, im = _derivative_coefficients(lmax)
     geom = ring_info(nside)
     inv_sin = _inverse_sin_theta(nside)
-    out = np.empty((alm.shape[0], 3, nside_to_npix(nside)), dtype=dtype)
+    out = np.empty((alm.shape[0], 6 if second else 3, nside_to_npix(nside)), dtype=dtype)
     padded = np.zeros((3, 1, alm_size(lmax + 1)), dtype=np.complex128)
     maps = np.empty((3, 1, out.shape[-1]))
     for i, a in enumerate(alm):
@@ -143,7 +170,9 @@ def synthesis_with_derivatives(
         np.multiply(im, u, out=d_phi)
         ducc0.sht.synthesis(alm=padded, lmax=lmax + 1, spin=0, nthreads=nthreads, map=maps, **geom)
         out[i, 0] = maps[0, 0]
-        np.multiply(maps[1:, 0], inv_sin, out=out[i, 1:])
+        np.multiply(maps[1:, 0], inv_sin, out=out[i, 1:3])
+        if second:
+            second_derivatives(a, nside, out[i, 3:], nthreads=nthreads)
     return out[0] if single else out
 
 

@@ -2,13 +2,16 @@
 
 Input maps are a DataArray with dims ``(sim, field, cell_ids)`` or ``(field, cell_ids)``
 (or an array of those shapes), ``field = [u, u_theta, u_phi]`` (field, ∂u/∂θ,
-(1/sinθ)∂u/∂φ), RING pixels. The same call works on numpy- and dask-backed maps (chunked along
-``sim``, whole maps per chunk) and gives identical numbers.
+(1/sinθ)∂u/∂φ) or, with second derivatives, ``+ [u_theta_theta, u_phi_phi, u_theta_phi]``
+(:data:`~ensemble.conventions.ALL_FIELDS`), RING pixels. The same call works on numpy- and
+dask-backed maps (chunked along ``sim``, whole maps per chunk) and gives identical numbers.
 
 Every measured variable is an entry of :data:`STATISTICS` (a :class:`Statistic`): one fused
 kernel pass per block of maps, then each entry derives its variable, in table order, from the
 kernel outputs and the entries before it. Inference, queries, figures and reports read the same
-table, so a new statistic is a derivation (or a kernel) plus :func:`register`.
+table, so a new statistic is a derivation (or a kernel) plus :func:`register`. A measurement
+stores a selection of the table (:func:`select`; default: the entries marked ``default``); the
+kernel computes the optional sums (V0, V2) only when a selected entry requires them.
 
 Each block is checked after the kernel; a ValueError names the map (its ``sim`` id, or "the
 observed map") and what is wrong: invalid pixels, a constant map, an empty threshold bin, a
@@ -26,18 +29,29 @@ import numpy as np
 import xarray as xr
 
 from . import kernels, sphere
-from .conventions import FIELDS, PIXEL_DIM, cell_attrs
+from .conventions import ALL_FIELDS, FIELDS, PIXEL_DIM, SECOND_DERIVATIVES, cell_attrs
 from .masks import Footprint
 from .provenance import provenance_attrs
 from .validation import check_finite
 
-KERNEL_INPUTS = ("w1", "counts", "dtensor", "moments", "nu", "dnu", "pixel_area", "directions")
+KERNEL_INPUTS = ("w1", "counts", "dtensor", "moments", "nu", "dnu", "pixel_area", "area", "directions", "above",
+                 "curvature")
 """What a derivation reads besides the statistics before it, per block of ``nsim`` maps:
 ``w1 (nsim, nnu, 3)`` the W1 components [a, b, c] of :mod:`ensemble.kernels`, ``counts
 (nsim, nnu)`` unmasked pixels per threshold bin, ``dtensor (nsim, 6)`` the D tensor,
 ``moments (nsim, 2)`` the field's mean and std over the mask, ``nu (nnu,)`` the bin centres,
-``dnu`` their width, ``pixel_area`` (sr) and, when measured with directions, ``directions
-(ndir, 3)`` unit vectors."""
+``dnu`` their width, ``pixel_area`` and ``area`` (the unmasked solid angle A), in sr; the
+optional inputs, present when a measured statistic requires them: ``directions (ndir, 3)``
+unit vectors (when measured with directions), ``above (nsim, nnu)`` the unmasked pixels with
+rescaled value ≥ ν and ``curvature (nsim, nnu)`` ΔΩ/Δν Σ_bin κ|∇u| (sr, the V2 sums of
+:func:`ensemble.kernels.fused_map_tensors`)."""
+
+OPTIONAL_INPUTS = ("directions", "above", "curvature")
+"""The inputs a statistic may require (:attr:`Statistic.requires`)."""
+
+KERNEL_OUTPUTS = {"above": 1, "curvature": 2}
+"""The optional kernel sums and the ``functionals`` level of
+:func:`ensemble.kernels.fused_batch_tensors` that computes them."""
 
 SIZES = {"component": 3, "i": 3, "j": 3, "xyz": 3}
 """Sizes of the fixed dims (``nu`` and ``direction`` follow the thresholds and directions)."""
@@ -61,8 +75,10 @@ class Statistic:
     fields it reads; label: its axis label in figures (TeX); combine: also combine its
     per-threshold p-values (Fisher, calibrated) and correlate its thresholds; beta: also fit a
     Beta distribution per threshold (values in (0, 1]; one entry at most); requires: optional
-    inputs it needs (``"directions"``), without which it is not measured; sizes: sizes of dims
-    of its own.
+    inputs it needs (:data:`OPTIONAL_INPUTS`): the kernel computes ``above`` and ``curvature``
+    when a measured statistic requires them, ``directions`` is given by the measurement (without
+    it the statistic is not measured); sizes: sizes of dims of its own; default: measured
+    unless a measurement selects the statistics (:func:`select`).
     """
 
     name: str
@@ -78,14 +94,17 @@ class Statistic:
     beta: bool = False
     requires: tuple[str, ...] = ()
     sizes: Mapping[str, int] = field(default_factory=dict)
+    default: bool = True
 
     def __post_init__(self):
         if self.name in KERNEL_INPUTS:
             raise ValueError(f"statistic {self.name!r}: the name of a kernel input {KERNEL_INPUTS}")
         if self.tail not in (None, "lower", "upper"):
             raise ValueError(f"statistic {self.name!r}: tail {self.tail!r}, expected 'lower', 'upper' or None")
-        if not set(self.fields) <= set(FIELDS):
-            raise ValueError(f"statistic {self.name!r}: fields {self.fields}, expected some of {FIELDS}")
+        if not set(self.fields) <= set(ALL_FIELDS):
+            raise ValueError(f"statistic {self.name!r}: fields {self.fields}, expected some of {ALL_FIELDS}")
+        if not set(self.requires) <= set(OPTIONAL_INPUTS):
+            raise ValueError(f"statistic {self.name!r}: requires {self.requires}, expected some of {OPTIONAL_INPUTS}")
         unsized = [d for d in self.dims if d not in (*SIZES, "nu", "direction", *self.sizes)]
         if unsized:
             raise ValueError(f"statistic {self.name!r}: dims {unsized} need their sizes")
@@ -113,6 +132,24 @@ def register(stat: Statistic) -> Statistic:
 def inferred() -> list[Statistic]:
     """The statistics with a p-value tail, in table order."""
     return [s for s in STATISTICS.values() if s.tail is not None]
+
+
+def select(names=None) -> tuple[str, ...]:
+    """The names of a selection of statistics in table order: ``names`` (any order), or by
+    default every entry marked ``default``; ValueError naming an unknown one."""
+    if names is None:
+        return tuple(s.name for s in STATISTICS.values() if s.default)
+    unknown = [n for n in names if n not in STATISTICS]
+    if unknown:
+        raise ValueError(f"unknown statistics {unknown}; the table holds {list(STATISTICS)}")
+    return tuple(n for n in STATISTICS if n in set(names))
+
+
+def fields_needed(names) -> tuple[str, ...]:
+    """The map fields the statistics ``names`` read: :data:`FIELDS`, or
+    :data:`~ensemble.conventions.ALL_FIELDS` if one of them reads a second derivative."""
+    read = {f for n in names for f in STATISTICS[n].fields}
+    return ALL_FIELDS if read & set(SECOND_DERIVATIVES) else FIELDS
 
 
 def _alpha(v):
@@ -155,6 +192,18 @@ def _field_std(v):
     return v["moments"][:, 1]
 
 
+def _v0(v):
+    return v["above"] * (v["pixel_area"] / v["area"])
+
+
+def _v1(v):
+    return _trace(v) * (4.0 * np.pi / v["area"])
+
+
+def _v2(v):
+    return v["curvature"] / (2.0 * np.pi * v["area"])
+
+
 for _stat in (
     Statistic("alpha", ("nu",), _alpha, tail="lower", combine=True, beta=True, label=r"$\alpha$",
               long_name="alpha = Lambda1/Lambda2 of the contour Minkowski tensor W1"),
@@ -170,6 +219,13 @@ for _stat in (
     Statistic("f", ("direction",), _f, requires=("directions",), label=r"$f(n)$", long_name="f(n) = n^T M n"),
     Statistic("field_mean", (), _field_mean, fields=("u",), label="mean", long_name="mean over the mask"),
     Statistic("field_std", (), _field_std, fields=("u",), label="std", long_name="std over the mask"),
+    Statistic("V0", ("nu",), _v0, tail="lower", combine=True, fields=("u",), requires=("above",), default=False,
+              label=r"$V_0$", long_name="V0: unmasked area fraction with u >= nu (the bin centre)"),
+    Statistic("V1", ("nu",), _v1, tail="lower", combine=True, default=False, label=r"$V_1$",
+              long_name="V1: contour length per unit area / 4 in the bin (tr W1 * 4 pi / A)"),
+    Statistic("V2", ("nu",), _v2, tail="lower", combine=True, fields=ALL_FIELDS, requires=("curvature",),
+              default=False, label=r"$V_2$",
+              long_name="V2: integrated geodesic curvature of the contours per unit area / 2 pi in the bin"),
 ):
     register(_stat)
 
@@ -216,11 +272,15 @@ def direction_grid(nside: int = 8) -> xr.Dataset:
     )
 
 
-def as_maps(maps) -> xr.DataArray:
-    """Maps as a DataArray ``(sim, field, cell_ids)`` with field labels :data:`FIELDS` (a
-    ``field`` coordinate in another order is reordered by label) and ``sim`` ids (positions
-    where the input has no ``sim`` coordinate)."""
-    expected = f"(sim, field={len(FIELDS)}, {PIXEL_DIM}) or (field={len(FIELDS)}, {PIXEL_DIM})"
+def as_maps(maps, names=None) -> xr.DataArray:
+    """Maps as a DataArray ``(sim, field, cell_ids)`` holding the fields the statistics
+    ``names`` read (:func:`fields_needed`; default selection if None), taken by label from a
+    ``field`` coordinate in any order, else by position (3 fields: :data:`FIELDS`, 6:
+    :data:`~ensemble.conventions.ALL_FIELDS`), and ``sim`` ids (positions where the input has
+    no ``sim`` coordinate)."""
+    names = select(names)
+    fields = fields_needed(names)
+    expected = f"(sim, field={len(fields)}, {PIXEL_DIM}) or (field={len(fields)}, {PIXEL_DIM})"
     if not isinstance(maps, xr.DataArray):
         arr = maps if hasattr(maps, "dask") or hasattr(maps, "chunks") else np.asarray(maps)
         if arr.ndim not in (2, 3):
@@ -228,18 +288,21 @@ def as_maps(maps) -> xr.DataArray:
         maps = xr.DataArray(arr, dims=("sim", "field", PIXEL_DIM)[3 - arr.ndim:])
     if maps.ndim == 2:
         maps = maps.expand_dims("sim")
-    if set(maps.dims) != {"sim", "field", PIXEL_DIM} or maps.sizes["field"] != len(FIELDS):
+    if set(maps.dims) != {"sim", "field", PIXEL_DIM} or (
+            "field" not in maps.coords and maps.sizes["field"] not in (len(FIELDS), len(ALL_FIELDS))):
         raise ValueError(f"maps: expected dims {expected}, got {dict(maps.sizes)}")
     maps = maps.transpose("sim", "field", PIXEL_DIM)
-    if "field" in maps.coords and list(maps.field.values) != list(FIELDS):
-        missing = [f for f in FIELDS if f not in maps.field.values]
+    if "field" not in maps.coords:
+        maps = maps.assign_coords(field=list(ALL_FIELDS[:maps.sizes["field"]]))
+    if list(maps.field.values) != list(fields):
+        missing = [f for f in fields if f not in maps.field.values]
         if missing:
-            users = [s.name for s in STATISTICS.values() if set(missing) & set(s.fields)]
+            users = [n for n in names if set(missing) & set(STATISTICS[n].fields)]
             raise ValueError(f"maps: no field {missing} (fields {maps.field.values.tolist()}); needed by {users}")
-        maps = maps.sel(field=list(FIELDS))
+        maps = maps.sel(field=list(fields))
     if "sim" not in maps.coords:
         maps = maps.assign_coords(sim=np.arange(maps.sizes["sim"]))
-    return maps.assign_coords(field=list(FIELDS))
+    return maps.assign_coords(field=list(fields))
 
 
 def kernel_arguments(footprint: Footprint, thresholds: Thresholds) -> tuple:
@@ -248,11 +311,11 @@ def kernel_arguments(footprint: Footprint, thresholds: Thresholds) -> tuple:
 
 
 def _absurd(values: np.ndarray, pixels: np.ndarray) -> str | None:
-    """The most extreme value of the fields ``(3, n)`` at ``pixels`` as ``"absurd value …"``
+    """The most extreme value of the fields ``(nf, n)`` at ``pixels`` as ``"absurd value …"``
     if it lies beyond :data:`ABSURD` robust standard deviations from its field's median, else
     None."""
     worst = (ABSURD, None)
-    for name, x in zip(FIELDS, np.asarray(values, dtype=np.float64)):
+    for name, x in zip(ALL_FIELDS, np.asarray(values, dtype=np.float64)):
         dev = np.abs(x - np.median(x))
         scale = 1.4826 * np.median(dev) or x.std()
         k = int(np.argmax(dev))
@@ -272,11 +335,12 @@ def _name(sims, k: int, single: bool, what: str | None) -> str:
 def _check(block, sims, single: bool, what: str | None, outputs: tuple, footprint: Footprint,
            thresholds: Thresholds) -> None:
     """ValueError naming the first map of a block whose kernel ``outputs`` are not valid."""
-    tensor, counts, dtensor, moments = outputs
+    tensor, counts, dtensor, moments = outputs[:4]
     sims = np.asarray(sims).tolist()
     bad = moments[:, 2] > 0
     if bad.any():
-        values, axes = block[bad][:, :, footprint.pixels], {"field": FIELDS, "pixel": footprint.pixels}
+        values = block[bad][:, :, footprint.pixels]
+        axes = {"field": ALL_FIELDS[:block.shape[1]], "pixel": footprint.pixels}
         if single:
             check_finite(values[0], f"{_name(sims, 0, single, what)} (unmasked pixels)", axes=axes)
         check_finite(values, f"{what or 'maps'} (unmasked pixels)",
@@ -319,15 +383,22 @@ def _also(names: list[str]) -> str:
 
 
 def _measure_block(block, sims, *, footprint: Footprint, thresholds: Thresholds, context: dict,
-                   stats: tuple[Statistic, ...], what: str | None, single: bool) -> tuple:
-    """The kernel over a block ``(nsim, 3, npix)``, checked, and every statistic of ``stats``."""
-    outputs = kernels.fused_batch_tensors(np.ascontiguousarray(block), *kernel_arguments(footprint, thresholds))
+                   sums: tuple[str, ...], stats: tuple[Statistic, ...], measured: tuple[str, ...],
+                   what: str | None, single: bool) -> tuple:
+    """The kernel over a block ``(nsim, nf, npix)`` with the optional ``sums``
+    (:data:`KERNEL_OUTPUTS`), checked; every statistic of ``stats`` derived, those named in
+    ``measured`` returned."""
+    level = max((KERNEL_OUTPUTS[k] for k in sums), default=0)
+    outputs = kernels.fused_batch_tensors(np.ascontiguousarray(block), *kernel_arguments(footprint, thresholds),
+                                          level)
     _check(block, sims, single, what, outputs, footprint, thresholds)
-    tensor, counts, dtensor, moments = outputs
-    values = {"w1": tensor, "counts": counts, "dtensor": dtensor, "moments": moments[:, :2], **context}
+    tensor, counts, dtensor, moments, above, curvature = outputs
+    optional = {"above": above, "curvature": curvature}
+    values = {"w1": tensor, "counts": counts, "dtensor": dtensor, "moments": moments[:, :2], **context,
+              **{k: optional[k] for k in sums}}
     for stat in stats:
         values[stat.name] = np.asarray(stat.derive(values), dtype=stat.dtype)
-    return tuple(values[stat.name] for stat in stats)
+    return tuple(values[name] for name in measured)
 
 
 def measure(
@@ -337,25 +408,30 @@ def measure(
     *,
     directions_nside: int | None = 8,
     what: str | None = None,
+    statistics=None,
 ) -> xr.Dataset:
-    """Every statistic of :data:`STATISTICS` of every map.
+    """The statistics ``statistics`` of :data:`STATISTICS` (names; default :func:`select`) of
+    every map.
 
     maps: see module docstring; footprint: the mask (same Nside); thresholds: ν bins;
     directions_nside: HEALPix grid for f(n) (None: no ``f``); what: how errors name the maps
     (default: "the observed map" for one map; "sim <id>" for the maps of a batch, prefixed by
-    ``what`` if given). Returns a Dataset with ``alpha(sim, nu)``, ``tensor(sim, nu,
-    component)``, ``trace(sim, nu)``, ``bin_pixels``, ``D(sim)``, ``M(sim, i, j)``,
+    ``what`` if given). Returns a Dataset with, by default, ``alpha(sim, nu)``, ``tensor(sim,
+    nu, component)``, ``trace(sim, nu)``, ``bin_pixels``, ``D(sim)``, ``M(sim, i, j)``,
     ``axis(sim, xyz)``, ``f(sim, direction)``, ``field_mean``, ``field_std`` and any registered
-    statistic; without a ``sim`` dim if the input had none.
+    default statistic (``V0``, ``V1``, ``V2`` when selected); without a ``sim`` dim if the input
+    had none.
     """
     single = np.ndim(maps) == 2
-    maps = as_maps(maps)
+    names = select(statistics)
+    maps = as_maps(maps, names)
     if maps.sizes[PIXEL_DIM] != footprint.mask.size:
         raise ValueError(
             f"mask {footprint.name!r} has Nside {footprint.nside} ({footprint.mask.size} pixels) but the "
             f"maps have {maps.sizes[PIXEL_DIM]} pixels"
         )
-    context = {"nu": thresholds.values, "dnu": thresholds.dnu, "pixel_area": footprint.pixel_area}
+    context = {"nu": thresholds.values, "dnu": thresholds.dnu, "pixel_area": footprint.pixel_area,
+               "area": footprint.pixels.size * footprint.pixel_area}
     coords = {"nu": ("nu", thresholds.values, {"dnu": thresholds.dnu, "units": "std of the field"}),
               "component": list(kernels.TENSOR_COMPONENTS), "xyz": ["x", "y", "z"], "i": ["x", "y", "z"],
               "j": ["x", "y", "z"]}
@@ -364,12 +440,14 @@ def measure(
         grid = direction_grid(directions_nside)
         context["directions"] = grid.vector.values
         sizes["direction"] = grid.sizes["direction"]
-    stats = tuple(s for s in STATISTICS.values() if set(s.requires) <= set(context))
+    sums = tuple(k for k in KERNEL_OUTPUTS if any(k in STATISTICS[n].requires for n in names))
+    derived = tuple(s for s in STATISTICS.values() if set(s.requires) <= {*context, *sums})
+    stats = tuple(s for s in derived if s.name in names)
     if maps.chunks is not None:
         maps = maps.chunk({"field": -1, PIXEL_DIM: -1})
     outputs = xr.apply_ufunc(
-        partial(_measure_block, footprint=footprint, thresholds=thresholds, context=context, stats=stats,
-                what=what, single=single),
+        partial(_measure_block, footprint=footprint, thresholds=thresholds, context=context, sums=sums,
+                stats=derived, measured=tuple(s.name for s in stats), what=what, single=single),
         maps,
         maps.sim,
         input_core_dims=[["field", PIXEL_DIM], []],

@@ -66,12 +66,35 @@ def _holder(lock: Path) -> str:
     return f"pid {pid} on host {host} since {since}"
 
 
+def _check_kind(path: Path, kind: str | None) -> None:
+    """ValueError if ``path`` is a file, a folder that is not a zarr store, or a store of the
+    other kind (``kind``: "map", "result" or None for any)."""
+    if path.is_file():
+        raise ValueError(f"{path} is a file, not a store; choose another path")
+    if not path.is_dir():
+        return
+    if not (path / "zarr.json").exists():
+        if any(path.iterdir()):
+            raise ValueError(f"{path} is a folder that is not a zarr store; choose another path")
+        return
+    is_map = (path / "maps" / "zarr.json").exists()
+    if kind == "result" and is_map:
+        raise ValueError(f"{path} is a map store (made by `ensemble simulate` or `ensemble ingest`), not a result "
+                         "store; choose another path for the results")
+    if kind == "map" and not is_map and any(p.is_dir() for p in path.iterdir()):
+        raise ValueError(f"{path} is not a map store (it holds no maps); choose another path")
+
+
 @contextmanager
-def writing(path) -> Iterator[None]:
+def writing(path, kind: str | None = None) -> Iterator[None]:
     """Hold the store's write lock for the enclosed block; :class:`StoreLocked` at once if
-    another live process holds it (a lock of a dead process on this host is taken over)."""
+    another live process holds it (a lock of a dead process on this host is taken over).
+    kind: "map" or "result", checked against what is at ``path``. A file-system error that
+    names no file is raised again naming the store."""
     from filelock import SoftFileLock, Timeout
 
+    path = Path(path)
+    _check_kind(path, kind)
     lock_file = lock_path(path)
     lock = SoftFileLock(lock_file, timeout=0)
     try:
@@ -80,10 +103,28 @@ def writing(path) -> Iterator[None]:
         raise StoreLocked(f"store {path} is being written by {_holder(lock_file)} ({socket.gethostname()} is this "
                           f"host); wait, or remove the lock {lock_file} if that process is gone") from None
     try:
-        _remove_temporaries(Path(path))
+        _remove_temporaries(path)
         yield
+    except OSError as exc:
+        if exc.filename is None and exc.errno is not None:
+            raise OSError(exc.errno, exc.strerror, str(path)) from exc
+        raise
     finally:
         lock.release()
+
+
+def check_group_name(group: str) -> None:
+    """ValueError unless ``group`` is a plain name (letters, digits, ``_.+-``, not starting with a dot)."""
+    import re
+
+    if not re.fullmatch(r"[A-Za-z0-9_+-][A-Za-z0-9_.+-]*", group):
+        raise ValueError(f"group {group!r}: expected a plain name (letters, digits, _ . + -, not starting with a dot)")
+
+
+def remove_parts(path, group: str, parts) -> None:
+    """Remove the parts ``parts`` (e.g. ``inference``) of a result group, if present."""
+    for part in parts:
+        shutil.rmtree(Path(path) / group / part, ignore_errors=True)
 
 
 def _temporary(path: Path, name: str) -> Path:
@@ -161,8 +202,8 @@ def write_dataset(ds: xr.Dataset, path, group: str | None = None) -> None:
     _text_coords(ds).to_zarr(tmp, mode="w", consolidated=False, zarr_format=3)
     if group:
         _require_groups(path, str(Path(group).parent))
-    old = final.with_name(final.name + f".old-{os.getpid()}") if final.exists() else None
-    if old is not None:
+    old = _temporary(path, f"old-{group or 'root'}") if final.exists() else None
+    if old is not None:  # beside the store: removed by the next writer if a kill lands here
         os.rename(final, old)
     os.rename(tmp, final)
     if old is not None:
@@ -277,21 +318,25 @@ def open_dataset(path, group: str | None = None) -> xr.Dataset:
 
 # --- map stores ---------------------------------------------------------------------------------
 
-def map_template(nside: int, units: str):
-    """``template(ids)`` of a map store: ``maps (sim, field, cell_ids)`` float32 [u, ∂θu,
-    ∂φu/sinθ] (lazy), the fields and the RING pixel ids with their xdggs attributes."""
+def map_template(nside: int, units: str, fields=None):
+    """``template(ids)`` of a map store: ``maps (sim, field, cell_ids)`` float32 of ``fields``
+    (default :data:`~ensemble.conventions.FIELDS`: [u, ∂θu, ∂φu/sinθ]; or
+    :data:`~ensemble.conventions.ALL_FIELDS`, with the second derivatives) (lazy), the fields
+    and the RING pixel ids with their xdggs attributes."""
     import dask.array as da
 
     from .conventions import FIELDS, PIXEL_DIM, cell_attrs
 
     npix = 12 * int(nside) ** 2
+    fields = list(FIELDS if fields is None else fields)
+    long_name = "field, d/dtheta, (1/sin theta) d/dphi" + (
+        "; covariant d2/dtheta2, d2/dphi2, d2/dtheta dphi" if len(fields) > len(FIELDS) else "")
 
     def template(ids: np.ndarray) -> xr.Dataset:
-        maps = da.zeros((ids.size, len(FIELDS), npix), dtype=np.float32, chunks=(max(ids.size, 1), len(FIELDS), npix))
+        maps = da.zeros((ids.size, len(fields), npix), dtype=np.float32, chunks=(max(ids.size, 1), len(fields), npix))
         return xr.Dataset(
-            {"maps": (("sim", "field", PIXEL_DIM), maps,
-                      {"units": units, "long_name": "field, d/dtheta, (1/sin theta) d/dphi"})},
-            coords={"sim": ids, "field": list(FIELDS),
+            {"maps": (("sim", "field", PIXEL_DIM), maps, {"units": units, "long_name": long_name})},
+            coords={"sim": ids, "field": fields,
                     PIXEL_DIM: (PIXEL_DIM, np.arange(npix, dtype=np.int64), cell_attrs(nside))})
 
     return template
@@ -324,6 +369,11 @@ def observed_map(path) -> tuple[np.ndarray, dict] | None:
     if attrs.get("observed_sha256") != digest(values):
         return None
     return values, attrs
+
+
+def read_attrs(path, group: str | None = None) -> dict:
+    """The attrs of a group of a store."""
+    return dict(zarr.open_group(path, mode="r", path=group or "").attrs)
 
 
 def set_attrs(path, attrs: dict, group: str | None = None) -> None:

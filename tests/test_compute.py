@@ -1,7 +1,6 @@
 """Schedulers, run configurations and the simulate / measure commands."""
 
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,7 +9,6 @@ import yaml
 from ensemble import cli, compute, config, runs, store
 from ensemble.ensembles import MapStore
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 RUN = {
     "generator": {"kind": "planted", "nside": 16, "fwhm_arcmin": 60.0, "root_seed": 3, "params": {"strength": 0.5}},
@@ -25,12 +23,6 @@ def write(tmp_path, data, name="run.yaml"):
     path = tmp_path / name
     path.write_text(yaml.safe_dump(data))
     return path
-
-
-@pytest.mark.parametrize("name", ["laptop.yaml", "cluster.yaml"])
-def test_example_configs_validate(name):
-    cfg = config.load_config(CONFIGS / name)
-    assert cfg.generator.nside in (64, 128) and cfg.measure is not None
 
 
 @pytest.mark.parametrize("data, field", [

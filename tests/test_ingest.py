@@ -190,6 +190,7 @@ def test_config_errors_name_the_file_and_field(tmp_path, datadir):
         ({"ingest": {**good["ingest"], "preparation": {"nside_out": 33}}}, "ingest.preparation"),
         ({"ingest": {**good["ingest"], "preparation": {"nside_out": 32, "lmax": 500}}}, "ingest.preparation"),
         ({"source": {**good["source"], "kind": "cmb"}}, "source.kind"),
+        ({"source": {"name": "nope"}}, "source: .*unknown source 'nope'"),
     ]
     for k, (update, match) in enumerate(invalid):
         path = write_config(tmp_path / f"c{k}.yaml", {**good, **update})
@@ -197,7 +198,6 @@ def test_config_errors_name_the_file_and_field(tmp_path, datadir):
             config.load_config(path)
     unbuildable = [  # valid YAML, refused when the source is built, before any work
         ({"source": {**good["source"], "colour": "blue"}}, "source 'smica'.*colour"),
-        ({"source": {"name": "nope"}}, "source: unknown source 'nope'"),
         ({"ingest": {**good["ingest"], "stores": {"dust": "x.zarr"}}}, "kind must be one of"),
     ]
     for k, (update, match) in enumerate(unbuildable):

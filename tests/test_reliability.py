@@ -16,6 +16,7 @@ import zarr
 
 from ensemble import cli, store
 
+from .kill import wait_for_complete
 from .regression import RESULT_VARS
 
 RUN = {
@@ -188,12 +189,7 @@ def test_ctrl_c_is_one_line_and_the_rerun_resumes(tmp_path, reference):
     config = write_config(folder)
     (folder / "maps.zarr").symlink_to(reference[0] / "maps.zarr")
     proc = ensemble_command("measure", config, "--scheduler", "threads", cwd=folder)
-    flags = folder / "results.zarr" / "cut" / "sims" / "complete"
-    deadline = time.time() + 60
-    while time.time() < deadline:
-        if (flags / "zarr.json").exists() and zarr.open_array(flags, mode="r")[:].sum() >= 8:
-            break
-        time.sleep(0.01)
+    wait_for_complete(proc, folder / "results.zarr" / "cut" / "sims", 8)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     if proc.returncode == 0:

@@ -10,8 +10,8 @@ from ensemble import beams, cli, generators, powerspec, query, report
 from tests.test_query import GROUP, NSIDE, NSIM, build_store
 
 PNG = b"\x89PNG\r\n\x1a\n"
-FIGURES = ("alpha", "alpha_correlation", "alpha_distribution", "trace", "D", "spectra")
-TEXTS = ("summary.json", "summary.txt", "tables.txt")
+FIGURES = ("alpha", "alpha_correlation", "alpha_distribution", "trace", "D", "f_map", "spectra")
+TEXTS = ("summary.json", "summary.txt", "tables.txt", "report.html")
 SPECTRA_SIMS = 30
 
 

@@ -7,23 +7,33 @@ import pytest
 from ensemble import beams, sphere
 
 
+YLM_NORMS = (np.sqrt(3 / (4 * np.pi)), np.sqrt(3 / (8 * np.pi)), 0.25 * np.sqrt(15 / (2 * np.pi)),
+             0.25 * np.sqrt(7 / np.pi))
+"""The normalisations of Y10, Y11, Y22, Y30 (up to their sign conventions below)."""
+
+
 def analytic_field(theta, phi):
     """u = 0.7 Y10 + 2 Re(Y11) + 2 Re(0.5i Y22) − 0.3 Y30 with ∂θu and (1/sinθ)∂φu."""
     c, s = np.cos(theta), np.sin(theta)
-    k10, k11, k22, k30 = np.sqrt(3 / (4 * np.pi)), np.sqrt(3 / (8 * np.pi)), 0.25 * np.sqrt(15 / (2 * np.pi)), 0.25 * np.sqrt(7 / np.pi)
+    k10, k11, k22, k30 = YLM_NORMS
     u = 0.7 * k10 * c - 2 * k11 * s * np.cos(phi) - k22 * s**2 * np.sin(2 * phi) - 0.3 * k30 * (5 * c**3 - 3 * c)
     du_theta = -0.7 * k10 * s - 2 * k11 * c * np.cos(phi) - 2 * k22 * s * c * np.sin(2 * phi) - 0.3 * k30 * (-15 * c**2 * s + 3 * s)
     du_phi = 2 * k11 * np.sin(phi) - 2 * k22 * s * np.cos(2 * phi)
     return np.stack([u, du_theta, du_phi])
 
 
-def test_derivatives_match_analytic_ylm():
-    nside, lmax = 32, 10
+def analytic_alm(lmax: int = 10) -> np.ndarray:
+    """The alms of :func:`analytic_field`."""
     alm = np.zeros(sphere.alm_size(lmax), complex)
     alm[hp.Alm.getidx(lmax, 1, 0)] = 0.7
     alm[hp.Alm.getidx(lmax, 1, 1)] = 1.0
     alm[hp.Alm.getidx(lmax, 2, 2)] = 0.5j
     alm[hp.Alm.getidx(lmax, 3, 0)] = -0.3
+    return alm
+
+
+def test_derivatives_match_analytic_ylm():
+    nside, alm = 32, analytic_alm()
     theta, phi = hp.pix2ang(nside, np.arange(hp.nside2npix(nside)))
     np.testing.assert_allclose(sphere.synthesis_with_derivatives(alm, nside), analytic_field(theta, phi), rtol=0, atol=1e-10)
 
@@ -101,3 +111,32 @@ def test_downgrade_mask_matches_ud_grade():
     np.testing.assert_allclose(sphere.downgrade_mask(nested, 4, "NESTED"), hp.ud_grade(mask, 4), rtol=1e-12)
     with pytest.raises(ValueError, match="cannot downgrade a mask of Nside 16 to 32"):
         sphere.downgrade_mask(mask, 32)
+
+
+def analytic_second_derivatives(theta, phi):
+    """u_;θθ, u_;φφ, u_;θφ of :func:`analytic_field` (covariant, orthonormal (e_θ, e_φ) frame)."""
+    c, s = np.cos(theta), np.sin(theta)
+    k10, k11, k22, k30 = YLM_NORMS
+    u_t = analytic_field(theta, phi)[1]
+    u_p = s * analytic_field(theta, phi)[2]  # ∂u/∂φ
+    u_tt = -0.7 * k10 * c + 2 * k11 * s * np.cos(phi) - 2 * k22 * np.cos(2 * theta) * np.sin(2 * phi) \
+        - 0.3 * k30 * (30 * c * s**2 - 15 * c**3 + 3 * c)
+    u_pp = 2 * k11 * s * np.cos(phi) + 4 * k22 * s**2 * np.sin(2 * phi)
+    u_tp = 2 * k11 * c * np.sin(phi) - 4 * k22 * s * c * np.cos(2 * phi)
+    return np.stack([u_tt, u_pp / s**2 + c / s * u_t, (u_tp - c / s * u_p) / s])
+
+
+def test_second_derivatives_match_analytic_ylm():
+    nside, alm = 32, analytic_alm()
+    theta, phi = hp.pix2ang(nside, np.arange(hp.nside2npix(nside)))
+    maps = sphere.synthesis_with_derivatives(alm, nside, second=True)
+    np.testing.assert_allclose(maps[3:], analytic_second_derivatives(theta, phi), rtol=0, atol=1e-8)
+    np.testing.assert_array_equal(maps[:3], sphere.synthesis_with_derivatives(alm, nside))
+
+
+def test_laplacian_of_second_derivatives_is_minus_l_l_plus_1():
+    nside, lmax = 64, 191
+    alm = hp.synalm(1.0 / (np.arange(lmax + 1) + 10.0) ** 2, lmax=lmax, new=True)
+    maps = sphere.synthesis_with_derivatives(alm[None], nside, second=True)[0]
+    laplacian = sphere.synthesis(sphere.almxfl(alm, -np.arange(lmax + 1) * (np.arange(lmax + 1) + 1.0)), nside)
+    np.testing.assert_allclose(maps[3] + maps[4], laplacian, rtol=0, atol=1e-10 * np.abs(laplacian).max())

@@ -1,0 +1,162 @@
+"""The ``files`` source: any component-separation map and its simulations, described in the
+config alone (no code, no plug-in).
+
+The observed file and the simulation patterns (``{k:05d}``-style, a CMB and a noise pattern;
+relative to ``data_dir``), the HDU and the Q, U columns (names or 0-based positions), the
+pixel ordering, the units and the polarisation convention (``auto``: from the header), and
+the input beam: a Gaussian FWHM, a column of a FITS beam table, or a text file of b_l. The
+tables are read by :func:`ensemble.healpix_fits.read_healpix`; the mask is the measure
+section's (``mask: {kind: fits | file, path: ...}``)."""
+
+from __future__ import annotations
+
+import re
+import string
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+
+from . import sphere
+from .healpix_fits import read_healpix, unit_factor
+from .planck import (KINDS, Q_NAMES, U_NAMES, StokesMaps, _gaussian, _gaussian_name, _polcconv, kind_parts,
+                     sum_simulation)
+from .sources import Source
+
+ORDERINGS = ("auto", "RING", "NESTED")
+
+
+def pattern_ids(directory: Path, pattern: str) -> dict[int, Path]:
+    """``{k: path}`` of the files in ``directory`` matching ``pattern`` (one field ``{k...}``)."""
+    regex, glob = "", ""
+    for literal, name, _, _ in string.Formatter().parse(pattern):
+        regex, glob = regex + re.escape(literal), glob + literal
+        if name is not None:
+            if name != "k":
+                raise ValueError(f"pattern {pattern!r}: the only field is {{k}} (e.g. {{k:05d}}), got {{{name}}}")
+            regex, glob = regex + r"(\d+)", glob + "*"
+    found = {}
+    for path in (directory / Path(pattern).parent).glob(Path(glob).name):
+        match = re.fullmatch(regex, str(path.relative_to(directory)))
+        if match and (directory / pattern.format(k=int(match.group(1)))) == path:
+            found[int(match.group(1))] = path
+    return dict(sorted(found.items()))
+
+
+class FilesSource(Source):
+    """A source configured by its files (see the module doc).
+
+    observed: the observed file; cmb, noise: patterns of the simulation files (kind
+    ``cmb+noise`` sums CMB k and noise k); hdu: the table (default: the first HEALPix table);
+    columns: Q and U (names or positions; default Q_STOKES/U_STOKES… else positions 1, 2);
+    ordering: ``auto`` (the header's ORDERING) or the true ordering when the header is wrong;
+    units: ``auto`` (TUNITn) or the unit of the values (``K_CMB``, ``uK_CMB``, …); polcconv:
+    ``auto`` (POLCCONV, COSMO if absent), ``COSMO`` or ``IAU``; beam: ``{fwhm_arcmin: x}``,
+    ``{file: beam.fits, column: POL_BEAM, hdu: 1}`` or ``{file: bl.txt, column: 0}`` (text,
+    one row per l from 0)."""
+
+    name = "files"
+    description = "any HEALPix Q/U files and simulation patterns, described in the config"
+    parts: ClassVar[dict[str, tuple[str, ...]]] = {k: kind_parts(k) for k in KINDS if "+" in k}
+
+    def __init__(self, observed, cmb: str | None = None, noise: str | None = None, *, data_dir=".",
+                 kind: str = KINDS[0], hdu: int | None = None, columns=("Q", "U"), ordering: str = "auto",
+                 units: str = "auto", polcconv: str = "auto", beam: dict, allow_unseen: bool = False):
+        self.parts_read = kind_parts(kind)
+        self.patterns = {"cmb": cmb, "noise": noise}
+        missing = [p for p in self.parts_read if self.patterns[p] is None]
+        if missing:
+            raise ValueError(f"files source: kind {kind!r} needs the pattern(s) {missing}")
+        if ordering not in ORDERINGS or polcconv not in ("auto", "COSMO", "IAU"):
+            raise ValueError(f"files source: ordering must be one of {ORDERINGS} and polcconv auto, COSMO or IAU "
+                             f"(got {ordering!r}, {polcconv!r})")
+        if not (set(beam) == {"fwhm_arcmin"} or {"file"} <= set(beam) <= {"file", "column", "hdu"}):
+            raise ValueError(f"files source: beam must be {{fwhm_arcmin: x}} or {{file, column, hdu}}, got {beam}")
+        self.data_dir = Path(data_dir)
+        self.observed_file = self.data_dir / observed
+        self.kind, self.hdu, self.columns = kind, hdu, list(columns)
+        self.ordering, self.units, self.polcconv, self.beam_spec = ordering, units, polcconv, dict(beam)
+        self.allow_unseen = allow_unseen
+        self._files = None
+
+    def _wanted(self) -> list:
+        names = {"Q": Q_NAMES, "U": U_NAMES}
+        return [((), c) if isinstance(c, int) else (names.get(c, (c,)), pos)
+                for c, pos in zip(self.columns, (1, 2))]
+
+    def read(self, path: Path) -> StokesMaps:
+        """Q, U of one file in μK, RING, COSMO, by the configured columns, ordering, units, convention."""
+        read = read_healpix(path, self._wanted(), hdu=self.hdu, convert_units=self.units == "auto",
+                            allow_unseen=self.allow_unseen, keywords=("POLCCONV",))
+        maps, attrs = read.maps, read.attrs
+        if self.units != "auto":
+            maps *= unit_factor(self.units, f"{path} (units of the config)")
+            attrs["units_in"] = [self.units] * 2
+        if self.ordering != "auto" and self.ordering != attrs["ordering_in"]:
+            reorder = sphere.nest_to_ring if self.ordering == "NESTED" else sphere.ring_to_nest
+            maps = np.stack([reorder(m) for m in maps])
+            attrs["ordering_in"] = f"{self.ordering} (the config's; the header says {attrs['ordering_in']})"
+        header = read.keywords["POLCCONV"]
+        convention = (None if header is None else str(header).strip()) if self.polcconv == "auto" else self.polcconv
+        maps[1] *= _polcconv(convention, f"{path} HDU {attrs['hdu']}", attrs)
+        return StokesMaps(maps[0], maps[1], read.nside, bad=read.bad, attrs=attrs)
+
+    def _beam_name(self) -> str:
+        spec = self.beam_spec
+        if "fwhm_arcmin" in spec:
+            return _gaussian_name(spec["fwhm_arcmin"])
+        return f"column {spec.get('column', 0)} of {self.data_dir / spec['file']}"
+
+    def _beam(self, nside: int) -> np.ndarray:
+        spec = self.beam_spec
+        if "fwhm_arcmin" in spec:
+            return _gaussian(spec["fwhm_arcmin"], nside)
+        path, column = self.data_dir / spec["file"], spec.get("column", 0)
+        if path.suffix.lower() in (".fits", ".fit", ".fz") or path.name.endswith(".fits.gz"):
+            from astropy.io import fits
+
+            with fits.open(path) as hdul:
+                bl = np.array(hdul[spec.get("hdu", 1)].data.field(column), dtype=np.float64).ravel()
+        else:
+            bl = np.loadtxt(path, ndmin=2)[:, int(column)]
+        return bl
+
+    def observed(self) -> StokesMaps:
+        maps = self.read(self.observed_file)
+        maps.beam, maps.attrs["beam"] = self._beam(maps.nside), self._beam_name()
+        return maps
+
+    @property
+    def files(self) -> dict[str, dict[int, Path]]:
+        if self._files is None:
+            self._files = {p: pattern_ids(self.data_dir, self.patterns[p]) for p in self.parts_read}
+        return self._files
+
+    def simulation_ids(self) -> np.ndarray:
+        ids = set.intersection(*(set(f) for f in self.files.values()))
+        if not ids:
+            raise FileNotFoundError(f"{self.data_dir}: no {self.kind} simulation files like "
+                                    f"{[self.patterns[p] for p in self.parts_read]}")
+        return np.array(sorted(ids), dtype=np.int64)
+
+    def simulation(self, sim: int) -> StokesMaps:
+        parts = []
+        for part in self.parts_read:
+            if sim not in self.files[part]:
+                raise KeyError(f"{self.data_dir}: no {part} file of simulation {sim} ({self.patterns[part]})")
+            maps = self.read(self.files[part][sim])
+            maps.attrs.update(files=[maps.attrs["file"]], sim=int(sim))
+            parts.append(maps)
+        return sum_simulation(parts)
+
+    def simulation_beam(self) -> np.ndarray:
+        return self._beam(self.read(self.observed_file).nside)
+
+    def listing(self) -> dict:
+        return {f"files_{p}_n": len(f) for p, f in self.files.items()}
+
+    def attrs(self) -> dict:
+        return {**super().attrs(), "sim_kind": self.kind, "observed_file": str(self.observed_file),
+                "patterns": [str(self.data_dir / self.patterns[p]) for p in self.parts_read], "hdu": self.hdu,
+                "columns": self.columns, "ordering": self.ordering, "units_in": self.units,
+                "polcconv": self.polcconv, "beam": self._beam_name(), "allow_unseen": self.allow_unseen}

@@ -1,0 +1,138 @@
+"""`ensemble run`: every step of a config, the SI sky consistent and the planted one not, the
+summary equal to the stored inference, Ctrl-C and a rerun equal to an uninterrupted run, a
+finished run left untouched, and an invalid config refused before any work."""
+
+import json
+import signal
+from importlib.resources import files
+
+import numpy as np
+import pytest
+import yaml
+
+from ensemble import cli, query
+
+from .kill import wait_for_complete
+from .test_reliability import RUN, ensemble_command, results_of, write_config
+
+
+def demo_config(folder, observed: dict):
+    """The embedded demo config at Nside 32 with 120 streamed sims and ``observed`` as the sky."""
+    cfg = yaml.safe_load((files("ensemble.data") / "demo.yaml").read_text())
+    cfg["generator"]["nside"] = 32
+    cfg["simulate"].update(sims={"start": 0, "stop": 120}, observed=observed)
+    cfg["measure"].update(thresholds={"start": -2.0, "stop": 2.0, "num": 17}, directions_nside=2,
+                          results=str(folder / "results.zarr"))
+    path = folder / "demo.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+@pytest.mark.parametrize("observed, si", [({"kind": "gaussian-si", "root_seed": 5}, True),
+                                          ({"kind": "planted", "root_seed": 5, "params": {"strength": 1.0}}, False)])
+def test_run_of_the_embedded_config(tmp_path, observed, si, capsys):
+    assert cli.main(["run", str(demo_config(tmp_path, observed)), "--quiet"]) == 0
+    out = tmp_path / "results-report" / "galcut-33"
+    numbers = json.loads((out / "summary.json").read_text())
+    stored = query.open_part(tmp_path / "results.zarr", "galcut-33", "inference")
+    assert numbers["alpha_calibrated_p"] == float(stored.alpha_calibrated_p)
+    assert numbers["D"] == float(stored.D.sel(result="value")) and numbers["n_sims"] == 120
+    assert (numbers["alpha_calibrated_p"] > 0.01) if si else (numbers["alpha_calibrated_p"] < 0.01)
+    assert (out / "report.html").stat().st_size > 50_000
+    text = capsys.readouterr().out
+    assert f"calibrated p {numbers['alpha_calibrated_p']:.4g}" in text and f"report: {out / 'report.html'}" in text
+
+
+def run_config(folder):
+    return write_config(folder, {**RUN, "report": {"spectra_sims": 12}})
+
+
+def mtimes(folder):
+    return {p: p.stat().st_mtime_ns for p in folder.rglob("*") if p.is_file()}
+
+
+def test_ctrl_c_in_the_measurement_then_reruns(tmp_path):
+    reference = tmp_path / "reference"
+    reference.mkdir()
+    assert cli.main(["run", str(run_config(reference)), "--quiet"]) == 0
+    folder = tmp_path / "interrupted"
+    folder.mkdir()
+    config = run_config(folder)
+    proc = ensemble_command("run", config, cwd=folder)
+    wait_for_complete(proc, folder / "results.zarr" / "cut" / "sims", 8)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    if proc.returncode == 0:
+        pytest.skip("the run finished before the interrupt")
+    assert proc.returncode == 130 and "rerun the same command to resume" in err and "Traceback" not in err, err
+    assert cli.main(["run", str(config), "--quiet"]) == 0
+    expect = results_of(reference / "results.zarr")
+    for name, values in results_of(folder / "results.zarr").items():
+        assert np.array_equal(values, expect[name]), name
+    for name in ("alpha", "D"):
+        assert np.array_equal(query.open_part(folder / "results.zarr", "cut", "inference")[name].values,
+                              query.open_part(reference / "results.zarr", "cut", "inference")[name].values)
+    before = mtimes(folder)
+    proc = ensemble_command("run", config, "--quiet", cwd=folder)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    steps = [line.split()[0] for line in out.splitlines()[:5]]
+    assert steps == ["simulate", "measure", "infer", "spectra", "report"], out
+    assert [line.split(": ")[-1] for line in out.splitlines()[:5]] == ["complete"] * 5, out
+    assert mtimes(folder) == before
+    reports = [folder / "results-report" / "cut", reference / "results-report" / "cut"]
+    assert (reports[0] / "tables.txt").read_text() == (reports[1] / "tables.txt").read_text()
+    numbers = [json.loads((r / "summary.json").read_text()) for r in reports]
+    made = ("created", "results_store")
+    assert [{k: v for k, v in n.items() if k not in made} for n in numbers] == [
+        {k: v for k, v in numbers[1].items() if k not in made}] * 2
+
+
+def test_only_and_until_select_steps(tmp_path, capsys):
+    config = run_config(tmp_path)
+    assert cli.main(["run", str(config), "--only", "simulate", "--quiet"]) == 0
+    assert (tmp_path / "maps.zarr").exists() and not (tmp_path / "results.zarr").exists()
+    assert cli.main(["run", str(config), "--until", "nosuchstep", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown step 'nosuchstep'; steps: simulate, ingest, measure, infer, spectra, report" in err
+
+
+def test_invalid_config_fails_before_any_work(tmp_path, capsys):
+    data = {**RUN, "simulate": {**RUN["simulate"], "store": str(tmp_path / "maps.zarr")},
+            "measure": {**RUN["measure"], "results": str(tmp_path / "r.zarr"), "thresholds": {"num": 0}}}
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(data))
+    for command in (["run", str(path)], ["config", "check", str(path)]):
+        assert cli.main(command) == 2
+        err = capsys.readouterr().err
+        assert "measure.thresholds.num: Input should be greater than or equal to 1" in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.yaml"]
+
+
+def test_config_check_show_and_schema(tmp_path, capsys):
+    config = run_config(tmp_path)
+    assert cli.main(["config", "check", str(config)]) == 0
+    assert capsys.readouterr().out.strip() == f"config {config}: valid"
+    assert cli.main(["config", "show", str(config)]) == 0
+    assert yaml.safe_load(capsys.readouterr().out)["measure"]["chunk_size"] == 8
+    assert cli.main(["config", "schema"]) == 0
+    schema = json.loads(capsys.readouterr().out)
+    assert {"generator", "measure", "ingest", "report"} <= set(schema["properties"])
+    assert schema["$defs"]["MeasureConfig"]["additionalProperties"] is False
+
+
+def test_progress_in_a_log_is_a_line_every_five_percent():
+    import io
+    import re
+
+    from ensemble.progress import Progress
+
+    log = io.StringIO()
+    bar = Progress(200, "measure cut", stream=log)
+    for _ in range(200):
+        bar.update()
+    lines = log.getvalue().splitlines()
+    assert len(lines) == 20 and "\r" not in log.getvalue()
+    for k, line in enumerate(lines, start=1):
+        expect = rf"measure cut: {10 * k}/200 sims \({5 * k}%\), [0-9.e+]+ sims/s, \d+:\d\d left"
+        assert re.fullmatch(expect, line), line
