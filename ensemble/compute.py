@@ -118,6 +118,13 @@ def task_bytes(nside: int, lmax: int, sims: int) -> int:
     return int(sims) * (3 * npix * 4 + nalm * 16) + 3 * npix * 8 + 3 * nalm * 16
 
 
+def ingest_task_bytes(nside_in: int) -> int:
+    """Memory of an ingest task that reads and prepares one simulation of Nside ``nside_in``
+    for up to three stores (bytes): about 7.5 float64 input maps (3.0 GB measured at Nside 2048,
+    ``docs/cluster.md``)."""
+    return int(7.5 * 8 * 12 * int(nside_in) ** 2)
+
+
 WORKER_BYTES = 300_000_000
 """Memory of a worker process before its tasks: Python, the libraries, numba's compiled kernels
 and distributed (0.26 GB measured, ``docs/cluster.md``)."""

@@ -160,6 +160,8 @@ class MeasureConfig(_Model):
     mask: MaskConfig = Field(default_factory=MaskConfig)
     directions_nside: int | None = Field(8, ge=1)
     chunk_size: int | None = Field(None, ge=1, description="sims per result chunk; default 16")
+    statistics: list[str] | None = Field(None, description="names of the table of statistics; default: alpha, "
+                                         "trace, D (V2 needs maps with second derivatives)")
     noise_store: Path | None = Field(None, description="a noise-only map store, measured with the same settings "
                                                        "into group <group>-noise (its D against the data's)")
 
@@ -268,6 +270,8 @@ class PreparationSettings(_Model):
     pixwin_in: bool = True
     beam_out_spin: Literal[0, 2] = 2
     nthreads: int = Field(1, ge=1)
+    field: Literal["T", "E", "B"] = Field("E", description="the field prepared (a store key 'KIND FIELD' overrides it)")
+    second_derivatives: bool = Field(False, description="also store u;θθ, u;φφ, u;θφ (for V2)")
 
     @model_validator(mode="after")
     def _check(self):

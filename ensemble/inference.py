@@ -35,13 +35,14 @@ LIMITS = ("index", "quantile")
 
 
 def check_compatible(observed: xr.Dataset, sims: xr.Dataset) -> None:
-    """Refuse to compare measurements with other thresholds, bin width, Nside or mask."""
+    """Refuse to compare measurements with other thresholds, bin width, Nside, mask, beam or
+    sky field (T, E, B)."""
     if observed.sizes.get("nu") != sims.sizes.get("nu") or not np.array_equal(observed.nu.values, sims.nu.values):
         raise ValueError(
             f"mismatched thresholds between data and simulations: data nu = {observed.nu.values.tolist()}, "
             f"simulations nu = {sims.nu.values.tolist()}"
         )
-    for key in ("dnu", "nside", "mask_sha256", "d_weights", "lmax", "fwhm_arcmin"):
+    for key in ("dnu", "nside", "mask_sha256", "d_weights", "lmax", "fwhm_arcmin", "field"):
         a, b = observed.attrs.get(key), sims.attrs.get(key)
         if a is not None and b is not None and a != b:
             raise ValueError(f"mismatched {key} between data ({a!r}) and simulations ({b!r}): refusing to compare")

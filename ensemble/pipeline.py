@@ -28,7 +28,7 @@ import numpy as np
 import xarray as xr
 
 from . import store
-from .compute import Executor, Interrupted, check_memory, task_bytes
+from .compute import Executor, Interrupted, check_memory, ingest_task_bytes, task_bytes
 from .measurement import MeasurementSpec, labelled
 from .conventions import PROVENANCE_KEYS, default_lmax, digest, jsonable
 from .provenance import provenance_attrs
@@ -322,6 +322,9 @@ def ingest(ensembles: dict, stores: dict, sims=None, *, skip_bad_files: bool = F
             for kind, (maps, attrs) in zip(lacking, observed):
                 _warn_notes(attrs.get("notes", []), warned)
                 store.write_observed_map(stores[kind], maps, attrs)
+        nside_in = max((store.observed_map(p) or (None, {}))[1].get("nside_in", 0) for p in stores.values())
+        if nside_in:  # known from the observed maps' files
+            check_memory(executor, ingest_task_bytes(nside_in), f"ingest of Nside-{nside_in} files")
         ids = sorted(set().union(*(t.keys() for t in targets.values())))
         items = [(sim, [k for k in stores if sim in targets[k]]) for sim in ids]
         try:

@@ -49,10 +49,11 @@ def footprint(cfg: MaskConfig, nside: int):
 
 
 def spec(cfg: MeasureConfig, nside: int):
-    """The :class:`~ensemble.pipeline.MeasurementSpec` of the measure section at ``nside``."""
-    from .pipeline import MeasurementSpec
+    """The :class:`~ensemble.measurement.MeasurementSpec` of the measure section at ``nside``."""
+    from .measurement import MeasurementSpec
 
-    return MeasurementSpec(footprint(cfg.mask, nside), thresholds(cfg.thresholds), cfg.directions_nside)
+    return MeasurementSpec(footprint(cfg.mask, nside), thresholds(cfg.thresholds), cfg.directions_nside,
+                           tuple(cfg.statistics) if cfg.statistics else None)
 
 
 def measured_store(cfg: RunConfig) -> Path | None:
@@ -91,13 +92,30 @@ def prepared_ensembles(cfg: RunConfig) -> dict:
     name = cfg.source.name
     if name not in classes:
         raise ValueError(f"source: unknown source {name!r}; available: {sorted(classes)}")
-    takes_kind = "kind" in inspect.signature(classes[name]).parameters
-    kinds = list(cfg.ingest.stores)
-    if not takes_kind and len(kinds) > 1:
-        raise ValueError(f"ingest.stores: source {name!r} has no kinds of simulation; give one store")
-    preparation = PreparationConfig(**cfg.ingest.preparation.model_dump())
-    return {kind: get_source(name, **cfg.source.options, **({"kind": kind} if takes_kind else {}))
-            .prepared(preparation) for kind in kinds}
+    parameters = inspect.signature(classes[name]).parameters
+    settings = cfg.ingest.preparation.model_dump()
+    out = {}
+    for key in cfg.ingest.stores:
+        kind, field = _store_key(key, settings["field"])
+        if "kind" not in parameters and kind != next(iter(cfg.ingest.stores)).split()[0]:
+            raise ValueError(f"ingest.stores: source {name!r} has no kinds of simulation; give one kind")
+        options = {**cfg.source.options, **({"kind": kind} if "kind" in parameters else {}),
+                   **({"intensity": True} if field == "T" and "intensity" in parameters else {})}
+        out[key] = get_source(name, **options).prepared(PreparationConfig(**{**settings, "field": field}))
+    return out
+
+
+def _store_key(key: str, default_field: str) -> tuple[str, str]:
+    """``(kind, field)`` of a key of ``ingest.stores``: ``KIND`` (the preparation's field) or
+    ``KIND FIELD`` with FIELD one of T, E, B (e.g. ``cmb+noise T``)."""
+    from .conventions import SKY_FIELDS
+
+    parts = key.split()
+    if len(parts) == 2 and parts[1] in SKY_FIELDS:
+        return parts[0], parts[1]
+    if len(parts) == 1:
+        return parts[0], default_field
+    raise ValueError(f"ingest.stores: key {key!r}: expected KIND or KIND FIELD with FIELD one of {SKY_FIELDS}")
 
 
 def recorded(cfg: RunConfig, *sections: str) -> dict:

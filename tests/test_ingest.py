@@ -81,6 +81,20 @@ def one_by_one(datadir, sim, parts):
     return prepare_e(qu[0], qu[1], beam_in=beam, nside_out=NSIDE_OUT).astype(np.float32)
 
 
+@pytest.fixture
+def reads(monkeypatch):
+    """How often each file is read (by name) while the test runs."""
+    counts = collections.Counter()
+    read_qu = planck.read_qu
+
+    def counted(path, **kwargs):
+        counts[path.name] += 1
+        return read_qu(path, **kwargs)
+
+    monkeypatch.setattr(planck, "read_qu", counted)
+    return counts
+
+
 def test_cluster_ingestion_equals_preparing_one_by_one(datadir, built):
     stores, reports = built
     assert [(r.kind, r.prepared, r.bad) for r in reports] == [
@@ -101,15 +115,7 @@ def test_cluster_ingestion_equals_preparing_one_by_one(datadir, built):
     assert ds.attrs["ffp10_skipped"] == {"cmb": [MISSING], "noise": []} and ds.attrs["prep_niter"] == 3
 
 
-def test_each_simulation_file_is_read_once_for_all_stores(tmp_path, datadir, built, monkeypatch):
-    reads = collections.Counter()
-    read_qu = planck.read_qu
-
-    def counted(path, **kwargs):
-        reads[path.name] += 1
-        return read_qu(path, **kwargs)
-
-    monkeypatch.setattr(planck, "read_qu", counted)
+def test_each_simulation_file_is_read_once_for_all_stores(tmp_path, datadir, built, reads):
     stores = {kind: tmp_path / path.name for kind, path in built[0].items()}
     cfg = config.RunConfig.model_validate(run_config(datadir, stores, sims=[0, 1, MISSING]))
     reports = ingest(cfg)
@@ -233,3 +239,34 @@ def test_readers_notes_reach_the_user_and_the_store(tmp_path, datadir, capsys):
     assert f"warning: {quiet} HDU 1: no POLCCONV keyword; assumed COSMO" in err
     notes = zarr.open_group(path, mode="r").attrs["notes"]
     assert list(notes) == ["3"] and any("assumed COSMO" in n for n in notes["3"])
+
+
+def test_t_and_e_stores_from_one_read_and_fields_refuse_to_be_compared(tmp_path, datadir, reads):
+    from ensemble import inference, masks, statistics
+    from ensemble.measurement import MeasurementSpec
+
+    stores = {"cmb+noise": tmp_path / "e.zarr", "cmb+noise T": tmp_path / "t.zarr"}
+    ingest(config.RunConfig.model_validate(run_config(datadir, stores, sims=[0, 1, 2])))
+    assert {n for name, n in reads.items() if "_mc_" in name} == {1}, reads  # each file read once for T and E
+    fields = {kind: zarr.open_group(path, mode="r").attrs["field"] for kind, path in stores.items()}
+    assert fields == {"cmb+noise": "E", "cmb+noise T": "T"}
+    spec = MeasurementSpec(masks.Footprint.full_sky(NSIDE_OUT), statistics.Thresholds.uniform(-1.5, 1.5, 7), None)
+    for kind, path in stores.items():
+        pipeline.measure(MapStore(path), tmp_path / "results.zarr", spec, group=kind.replace(" ", "-"),
+                         executor=Executor(progress=False))
+    e_observed = xr.open_zarr(tmp_path / "results.zarr", group="cmb+noise/observed", consolidated=False)
+    t_sims = xr.open_zarr(tmp_path / "results.zarr", group="cmb+noise-T/sims", consolidated=False)
+    with pytest.raises(ValueError, match=r"mismatched field between data \('E'\) and simulations \('T'\)"):
+        inference.infer(e_observed, t_sims, beta=False)
+
+
+def test_ingest_memory_is_checked_before_the_simulations(tmp_path, datadir, monkeypatch):
+    from ensemble import compute
+
+    path = tmp_path / "maps.zarr"
+    cfg = config.RunConfig.model_validate(run_config(datadir, {"cmb+noise": path}, sims=[0, 1]))
+    monkeypatch.setattr(pipeline, "ingest_task_bytes", lambda nside_in: 10**15 if nside_in == NSIDE_IN else 0)
+    with pytest.raises(ValueError, match=rf"ingest of Nside-{NSIDE_IN} files: 2 tasks at once need about"):
+        ingest(cfg)
+    assert not zarr.open_group(path, mode="r")["complete"][:].any(), "no simulation was prepared"
+    assert compute.ingest_task_bytes(2048) / 1e9 == pytest.approx(3.0, rel=0.02)

@@ -30,9 +30,9 @@ RUN = {
 
 
 def write_config(folder, data=RUN, name="run.yaml"):
-    """``data`` with its stores in ``folder``, written there as ``name``."""
-    data = {**data, "simulate": {**data["simulate"], "store": str(folder / "maps.zarr")},
-            "measure": {**data["measure"], "results": str(folder / "results.zarr")}}
+    """``data`` with its relative store paths in ``folder``, written there as ``name``."""
+    data = {**data, "simulate": {**data["simulate"], "store": str(folder / data["simulate"]["store"])},
+            "measure": {**data["measure"], "results": str(folder / data["measure"]["results"])}}
     path = folder / name
     path.write_text(yaml.safe_dump(data))
     return path
@@ -232,3 +232,92 @@ def test_a_failed_measure_does_not_tie_the_group_to_its_settings(tmp_path, refer
     assert cli.main(["measure", str(write_config(tmp_path)), "--quiet"]) == 0
     for name, values in results_of(tmp_path / "results.zarr").items():
         assert np.array_equal(values, reference[2][name]), name
+
+
+def _with(data, section, **values):
+    return {**data, section: {**data[section], **values}}
+
+
+@pytest.mark.parametrize("update, message", [
+    (lambda d: _with(d, "measure", group=".."), "measure.group"),
+    (lambda d: _with(d, "simulate", sims={"start": 0, "stop": 10**11}), "at most"),
+    (lambda d: _with(d, "generator", kind="planted", params={"strength": "abc"}), "generator 'planted'"),
+    (lambda d: _with(d, "generator", fwhm_arcmin=1e7), "non-finite"),
+])
+def test_hostile_settings_are_one_line_before_any_write(tmp_path, capsys, update, message):
+    config = write_config(tmp_path, update(RUN))
+    assert cli.main(["simulate", str(config), "--quiet"]) == 2 or cli.main(["measure", str(config), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) <= 3 and message in err and "Traceback" not in err, err
+    assert not (tmp_path / "maps.zarr" / "maps" / "c").exists(), "no map was written"
+
+
+def test_paths_of_the_wrong_kind_are_refused(tmp_path, reference, capsys):
+    config = write_config(tmp_path, _with(RUN, "measure", results=str(reference[0] / "maps.zarr")))
+    (tmp_path / "maps.zarr").symlink_to(reference[0] / "maps.zarr")
+    cases = [(["measure", str(config)], "is a map store"),
+             (["simulate", str(write_config(tmp_path, _with(RUN, "simulate", store=str(reference[0] / "results.zarr")),
+                                            "s.yaml"))], "is not a map store")]
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    (plain / "notes.txt").write_text("mine")
+    cases.append((["measure", str(write_config(tmp_path, _with(RUN, "measure", results=str(plain)), "p.yaml"))],
+                  "is a folder that is not a zarr store"))
+    for args, message in cases:
+        assert cli.main([*args, "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, err
+    assert (plain / "notes.txt").read_text() == "mine" and sorted(p.name for p in plain.iterdir()) == ["notes.txt"]
+
+
+def test_remeasuring_removes_the_stale_inference_and_empty_ranges_write_nothing(tmp_path, capsys):
+    folder = tmp_path
+    config = write_config(folder)
+    for step in ("simulate", "measure", "infer"):
+        assert cli.main([step, str(config), "--quiet"]) == 0
+    inference = folder / "results.zarr" / "cut" / "inference"
+    before = store.open_dataset(folder / "results.zarr", "cut/inference").alpha_fisher_p.values
+    assert cli.main(["infer", str(config), "--quiet", "--nu-range", "5", "9"]) == 2
+    assert "holds no threshold" in capsys.readouterr().err
+    assert store.open_dataset(folder / "results.zarr", "cut/inference").alpha_fisher_p.values == before
+    grown = write_config(folder, _with(RUN, "simulate", sims={"start": 0, "stop": 104}))
+    assert cli.main(["simulate", str(grown), "--quiet"]) == 0
+    assert cli.main(["measure", str(grown), "--quiet"]) == 0
+    assert not inference.exists(), "the inference of 96 sims is not served for 104"
+
+
+def test_a_refused_simulate_leaves_the_store_untouched(tmp_path, capsys):
+    config = write_config(tmp_path)
+    assert cli.main(["simulate", str(config), "--quiet"]) == 0
+    before = {name: arr[...] for name, arr in zarr.open_group(tmp_path / "maps.zarr").arrays()}
+    other = _with(RUN, "simulate", sims={"start": 0, "stop": 104},
+                  observed={"kind": "planted", "root_seed": 5, "params": {"strength": 1.0}})
+    assert cli.main(["simulate", str(write_config(tmp_path, other, "other.yaml")), "--quiet"]) == 2
+    assert "another observed map" in capsys.readouterr().err
+    after = {name: arr[...] for name, arr in zarr.open_group(tmp_path / "maps.zarr").arrays()}
+    assert all(np.array_equal(before[k], after[k]) for k in before) and sorted(before) == sorted(after)
+
+
+def test_a_lost_observed_chunk_is_an_error_for_measure(tmp_path, capsys):
+    config = write_config(tmp_path)
+    assert cli.main(["simulate", str(config), "--quiet"]) == 0
+    for chunk in (tmp_path / "maps.zarr" / "observed" / "c").rglob("*"):
+        if chunk.is_file():
+            chunk.unlink()
+    assert cli.main(["measure", str(config), "--quiet"]) == 2
+    assert "its observed map does not match its recorded hash" in capsys.readouterr().err
+
+
+def test_measure_sims_select_from_a_store(tmp_path, reference):
+    config = write_config(tmp_path, _with(RUN, "measure", sims={"start": 10, "stop": 30}))
+    (tmp_path / "maps.zarr").symlink_to(reference[0] / "maps.zarr")
+    assert cli.main(["measure", str(config), "--quiet"]) == 0
+    sims = store.open_dataset(tmp_path / "results.zarr", "cut/sims")
+    assert sims.sim.values.tolist() == list(range(10, 30))
+    np.testing.assert_array_equal(sims.alpha.values, reference[2]["sims/alpha"][10:30])
+
+
+def test_chunk_size_must_be_positive(tmp_path):
+    for bad in ("0", "-3"):
+        with pytest.raises(SystemExit):
+            cli.main(["simulate", str(write_config(tmp_path)), "--chunk-size", bad])
