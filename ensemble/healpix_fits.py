@@ -37,7 +37,7 @@ import numpy as np
 
 from . import sphere
 from .conventions import UNSEEN
-from .kernels import count_invalid
+from .kernels import count_invalid, max_deviation
 from .validation import bad_pixels
 
 __all__ = ["FitsFormatError", "FitsFormatWarning", "HealpixMaps", "BinaryMask", "add_note", "unit_factor", "open_fits",
@@ -84,6 +84,24 @@ def unit_factor(unit: str, where: str) -> float:
     if key not in _UNITS:
         raise FitsFormatError(f"{where}: unknown unit {unit!r} (expected K_CMB, uK_CMB or μK)")
     return _UNITS[key]
+
+
+ABSURD_INPUT = 1e6
+"""A map value farther than this many robust standard deviations (1.4826 × the MAD of a
+subsample) from the median is absurd: the file is corrupted."""
+
+
+def _check_plausible(col: np.ndarray, where: str) -> None:
+    """FitsFormatError if a column holds a value beyond :data:`ABSURD_INPUT` robust standard
+    deviations (one pass, no temporaries; the scale from 10⁵ pixels)."""
+    sample = np.asarray(col[:: max(1, col.size // 100_000)], dtype=np.float64)
+    center = float(np.median(sample))
+    scale = 1.4826 * float(np.median(np.abs(sample - center)))
+    if scale > 0:
+        row, dev = max_deviation(col, center)
+        if dev > ABSURD_INPUT * scale:
+            raise FitsFormatError(f"{where}: absurd value {col[row]:.3g} at row {row} ({dev / scale:.2g} × the "
+                                  "column's robust std); a corrupted file?")
 
 
 @contextmanager
@@ -310,6 +328,8 @@ def read_healpix(path, wanted, *, hdu: int | None = None, convert_units: bool = 
                                           f"(UNSEEN = {UNSEEN:g}); pass allow_unseen=True to mask them")
                 col[bad] = 0.0
                 bad_any |= bad
+            if convert_units:
+                _check_plausible(col, f"{where} column {names[i]}")
             if k == 0:
                 _check_ordering(col, ordering, where, attrs)
             if ordering == "NESTED":

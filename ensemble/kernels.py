@@ -39,6 +39,17 @@ def count_invalid(values):
     return n
 
 
+@numba.njit(nogil=True, cache=True)
+def max_deviation(values, center):
+    """Index and size of the largest |x − center| of a 1-D array (no temporaries)."""
+    k, worst = 0, 0.0
+    for i in range(values.size):
+        d = abs(values[i] - center)
+        if d > worst:
+            k, worst = i, d
+    return k, worst
+
+
 @_jit
 def masked_moments(u, runs):
     """Mean and std (ddof 0) of ``u`` over the pixel runs ``(nrun, 2)``, in one float64 pass

@@ -207,7 +207,8 @@ def report(results, group: str | None, out, *, maps=None, footprint=None, spectr
            infer_options: dict | None = None, config: dict | None = None, noise=None, noise_group: str | None = None,
            config_text: str | None = None) -> list[Path]:
     """Figures, summary and ``report.html`` of ``results``/``group`` in ``out`` (inferring first
-    the groups without inference, or all if ``reinfer``); maps: a map store for the power
+    the groups whose inference is missing or not current, :func:`inference_current`, or all
+    if ``reinfer``); maps: a map store for the power
     spectra (stored in ``<group>/spectra``); noise: a noise-only map store for γ; noise_group:
     the group of the noise-only measurement; config_text: the resolved config for the page."""
     from . import query
@@ -215,13 +216,18 @@ def report(results, group: str | None, out, *, maps=None, footprint=None, spectr
 
     group = query.resolve_group(results, group)
     for name in (group, noise_group) if noise_group is not None else (group,):
-        if reinfer or "inference" not in query.groups(results)[name]:
-            infer(results, name, **(infer_options or {}), config=config)
+        options = INFER_DEFAULTS | (infer_options or {})
+        if reinfer or not inference_current(results, name, options):
+            infer(results, name, **options, config=config)
     spec = None if maps is None else spectra(results, group, maps, footprint, nsims=spectra_sims,
                                              apodization_deg=apodization_deg, noise=noise)
     return reports.write_report(results, group, out, spectra=spec, footprint=footprint, alpha_nu=alpha_nu,
                                 noise_group=noise_group, config_text=config_text,
                                 stores={label: path for label, path in (("maps", maps), ("noise maps", noise)) if path})
+
+
+INFER_DEFAULTS = {"estimator": "add-one", "limits": "index", "nu_range": (-2.0, 2.0), "beta": True}
+"""The options of :func:`infer` when none are given."""
 
 
 # --- ingest -------------------------------------------------------------------------------------

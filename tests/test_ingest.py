@@ -270,3 +270,19 @@ def test_ingest_memory_is_checked_before_the_simulations(tmp_path, datadir, monk
         ingest(cfg)
     assert not zarr.open_group(path, mode="r")["complete"][:].any(), "no simulation was prepared"
     assert compute.ingest_task_bytes(2048) / 1e9 == pytest.approx(3.0, rel=0.02)
+
+
+def test_an_absurd_value_in_a_file_fails_that_sim_naming_the_file(tmp_path, datadir, capsys):
+    from astropy.io import fits
+
+    data = tmp_path / "data"
+    shutil.copytree(datadir, data)
+    spiked = data / planck.NOISE_PATTERN.format(method="smica", k=3)
+    with fits.open(spiked, mode="update") as hdul:
+        hdul[1].data["Q_STOKES"][100] = 1e20
+    path = tmp_path / "maps.zarr"
+    cfg = run_config(data, {"cmb+noise": path}, sims=[2, 3, 4])
+    assert cli.main(["ingest", write_config(tmp_path / "a.yaml", cfg), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert f"sim 3: FitsFormatError: {spiked} HDU 1 column Q_STOKES: absurd value 1e+20 at row 100" in err, err
+    assert MapStore(path).failed == [3]

@@ -321,3 +321,13 @@ def test_chunk_size_must_be_positive(tmp_path):
     for bad in ("0", "-3"):
         with pytest.raises(SystemExit):
             cli.main(["simulate", str(write_config(tmp_path)), "--chunk-size", bad])
+
+
+def test_report_does_not_serve_an_inference_made_with_other_options(tmp_path):
+    config = write_config(tmp_path)
+    for step in ("simulate", "measure"):
+        assert cli.main([step, str(config), "--quiet"]) == 0
+    assert cli.main(["infer", str(config), "--quiet", "--estimator", "exact"]) == 0
+    assert cli.main(["report", str(config), "--quiet"]) == 0  # the config asks for add-one
+    held = store.open_dataset(tmp_path / "results.zarr", "cut/inference")
+    assert str(held.pvalue_estimator.values) == "add-one"
