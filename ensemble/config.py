@@ -23,6 +23,8 @@ from typing import Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from .conventions import GROUP_NAME
+
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -155,7 +157,7 @@ class MeasureConfig(_Model):
     store: Path | None = None
     sims: SimRange | None = None
     results: Path
-    group: str = Field("default", pattern=r"^[A-Za-z0-9_+-][A-Za-z0-9_.+-]*$")
+    group: str = Field("default", pattern=f"^{GROUP_NAME}$")
     thresholds: ThresholdsConfig = Field(default_factory=ThresholdsConfig)
     mask: MaskConfig = Field(default_factory=MaskConfig)
     directions_nside: int | None = Field(8, ge=1)

@@ -26,6 +26,9 @@ PIXEL_DIM = "cell_ids"
 UNSEEN = -1.6375e30
 """HEALPix's value of a missing pixel (Planck's ``BAD_DATA``)."""
 
+GROUP_NAME = r"[A-Za-z0-9_+-][A-Za-z0-9_.+-]*"
+"""A result group's name: letters, digits and ``_ . + -``, not starting with a dot."""
+
 PROVENANCE_KEYS = ("software", "command", "created", "config_hash")
 """Attributes that say how and when something was made, not what it holds: never compared."""
 

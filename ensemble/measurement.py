@@ -77,7 +77,8 @@ def labelled(maps, ids) -> xr.DataArray:
     return xr.DataArray(maps, dims=("sim", "field", PIXEL_DIM), coords={"sim": np.asarray(ids, dtype=np.int64)})
 
 
-def _measure_batch(ids, ensemble, spec: MeasurementSpec, dtype) -> xr.Dataset:
+def measure_batch(ids, ensemble, spec: MeasurementSpec, dtype=np.float32) -> xr.Dataset:
+    """The measurement of sims ``ids`` of ``ensemble``, drawn in ``dtype`` (float32: as stored)."""
     return spec.measure(labelled(ensemble.draw_batch(ids, dtype=dtype), ids))
 
 
@@ -88,6 +89,6 @@ def measured(ensemble, spec: MeasurementSpec, *, executor: Executor | None = Non
     executor = executor or Executor()
     ids = np.asarray(ensemble.sims, dtype=np.int64)
     batches = [ids[lo:lo + chunk_size] for lo in range(0, ids.size, chunk_size)]
-    parts = list(executor.map(_measure_batch, batches, executor.share(ensemble), executor.share(spec), dtype,
+    parts = list(executor.map(measure_batch, batches, executor.share(ensemble), executor.share(spec), dtype,
                               label=label, weights=[b.size for b in batches]))
     return xr.concat(parts, "sim").sel(sim=ids)

@@ -29,7 +29,7 @@ import xarray as xr
 
 from . import store
 from .compute import Executor, Interrupted, check_memory, ingest_task_bytes, task_bytes
-from .measurement import MeasurementSpec, labelled
+from .measurement import MeasurementSpec, measure_batch
 from .conventions import PROVENANCE_KEYS, default_lmax, digest, jsonable
 from .provenance import provenance_attrs
 
@@ -85,6 +85,19 @@ def _observed_to_write(path: Path, ensemble) -> tuple[np.ndarray, dict] | None:
     return None
 
 
+def _contiguous(ids: np.ndarray) -> bool:
+    return ids.size > 0 and bool(np.all(np.diff(ids) == 1))
+
+
+def _check_no_gap(path: Path, sims: np.ndarray) -> None:
+    """StoreMismatch if a store of consecutive ids would get a run of consecutive ids that
+    leaves a gap after them or starts before them (a mistyped range)."""
+    held = store.Table(path, None).sims
+    if _contiguous(held) and _contiguous(sims) and not held[0] <= sims[0] <= held[-1] + 1:
+        raise store.StoreMismatch(f"map store {path}: holds sims {held[0]}..{held[-1]}; the run's sims "
+                                  f"{sims[0]}..{sims[-1]} would leave a gap or start before them")
+
+
 def simulate(ensemble, path, *, chunk_size: int = 16, executor: Executor | None = None,
              config: dict | None = None) -> list[int]:
     """Create, append to or resume the map store at ``path`` so that it holds every sim of
@@ -94,11 +107,12 @@ def simulate(ensemble, path, *, chunk_size: int = 16, executor: Executor | None 
     executor = _resolve(executor)
     path = Path(path)
     attrs = {**ensemble.attrs(), "chunk_size": chunk_size, **provenance_attrs(config)}
-    check_memory(executor, task_bytes(ensemble.nside, attrs.get("lmax", 3 * ensemble.nside - 1), chunk_size),
+    check_memory(executor, task_bytes(ensemble.nside, attrs.get("lmax", default_lmax(ensemble.nside)), chunk_size),
                  f"simulate {path}")
     with store.writing(path, kind="map"):
         if (path / "zarr.json").exists():  # the maps' settings first: the most telling mismatch
             store.check_attrs(f"map store {path}", store.read_attrs(path), attrs)
+            _check_no_gap(path, ensemble.sims)
         observed = _observed_to_write(path, ensemble)
         template = store.map_template(ensemble.nside, attrs.get("units", ""), attrs.get("fields"))
         table = store.open_table(path, None, template, ensemble.sims, chunk=chunk_size, attrs=attrs,
@@ -113,8 +127,7 @@ def simulate(ensemble, path, *, chunk_size: int = 16, executor: Executor | None 
 
 def _measure_chunk(item, ensemble, spec: MeasurementSpec, results: str, group: str) -> tuple[int, int]:
     lo, hi, ids = item
-    ds = spec.measure(labelled(ensemble.draw_batch(ids, dtype=np.float32), ids))
-    store.write_chunk(results, f"{group}/sims", ds, lo, hi)
+    store.write_chunk(results, f"{group}/sims", measure_batch(ids, ensemble, spec), lo, hi)
     return lo, hi
 
 
@@ -158,7 +171,7 @@ def measure(ensemble, results, spec: MeasurementSpec, *, group: str = "default",
     spec.check_fields(ensemble)
     attrs = {**ensemble.attrs(), **spec.attrs()}
     chunk = chunk_size or 16
-    check_memory(executor, task_bytes(ensemble.nside, attrs.get("lmax", 3 * ensemble.nside - 1), chunk),
+    check_memory(executor, task_bytes(ensemble.nside, attrs.get("lmax", default_lmax(ensemble.nside)), chunk),
                  f"measure {results}")
     store.check_group_name(group)
     with store.writing(results, kind="result"):
@@ -322,13 +335,15 @@ def ingest(ensembles: dict, stores: dict, sims=None, *, skip_bad_files: bool = F
         for kind, path in stores.items():
             locks.enter_context(store.writing(path, kind="map"))
             reports[kind], targets[kind] = _open_ingested(kind, Path(path), ensembles[kind], sims, config)
-        lacking = [k for k in stores if store.observed_map(stores[k]) is None]
+        held = {k: store.observed_map(p) for k, p in stores.items()}
+        lacking = [k for k, observed in held.items() if observed is None]
         shared = executor.share(ensembles)
         for observed in executor.map(_prepare_observed, [lacking], shared, label="observed maps") if lacking else []:
             for kind, (maps, attrs) in zip(lacking, observed):
                 _warn_notes(attrs.get("notes", []), warned)
                 store.write_observed_map(stores[kind], maps, attrs)
-        nside_in = max((store.observed_map(p) or (None, {}))[1].get("nside_in", 0) for p in stores.values())
+                held[kind] = maps, attrs
+        nside_in = max((observed[1].get("nside_in", 0) for observed in held.values() if observed), default=0)
         if nside_in:  # known from the observed maps' files
             check_memory(executor, ingest_task_bytes(nside_in), f"ingest of Nside-{nside_in} files")
         ids = sorted(set().union(*(t.keys() for t in targets.values())))
@@ -343,9 +358,11 @@ def ingest(ensembles: dict, stores: dict, sims=None, *, skip_bad_files: bool = F
                         reports[kind].bad[sim] = error
                     if notes.get(kind):
                         reports[kind].notes[sim] = notes[kind]
-        except KeyboardInterrupt:
-            done = sum(len(r.prepared) for r in reports.values())
-            raise Interrupted(done, sum(len(t) for t in targets.values())) from None
+        except KeyboardInterrupt:  # the running tasks have finished: count the sims every store holds
+            tables = [store.Table(path, None) for path in stores.values()]
+            wanted = set().union(*(t.sims.tolist() for t in tables))
+            missing = set().union(*(t.sims[~t.complete].tolist() for t in tables))
+            raise Interrupted(len(wanted - missing), len(wanted)) from None
         finally:
             for kind, report in reports.items():
                 _record_failures(report)

@@ -39,7 +39,7 @@ import numpy as np
 import xarray as xr
 import zarr
 
-from .conventions import PROVENANCE_KEYS, digest, jsonable
+from .conventions import GROUP_NAME, PROVENANCE_KEYS, digest, jsonable
 
 
 class StoreMismatch(ValueError):
@@ -114,10 +114,10 @@ def writing(path, kind: str | None = None) -> Iterator[None]:
 
 
 def check_group_name(group: str) -> None:
-    """ValueError unless ``group`` is a plain name (letters, digits, ``_.+-``, not starting with a dot)."""
+    """ValueError unless ``group`` is a plain name (:data:`ensemble.conventions.GROUP_NAME`)."""
     import re
 
-    if not re.fullmatch(r"[A-Za-z0-9_+-][A-Za-z0-9_.+-]*", group):
+    if not re.fullmatch(GROUP_NAME, group):
         raise ValueError(f"group {group!r}: expected a plain name (letters, digits, _ . + -, not starting with a dot)")
 
 

@@ -17,7 +17,7 @@ from ensemble.compute import Executor
 from ensemble.ensembles import MapStore
 from ensemble.prepare import prepare_e
 
-from .kill import run_and_kill
+from .kill import run_and_kill, wait_for_complete
 
 NSIDE_IN, NSIDE_OUT, NSIMS, MISSING = 64, 32, 13, 5  # 12 CMB+noise pairs: CMB 5 is missing
 PAIRS = [k for k in range(NSIMS) if k != MISSING]
@@ -286,3 +286,23 @@ def test_an_absurd_value_in_a_file_fails_that_sim_naming_the_file(tmp_path, data
     err = capsys.readouterr().err
     assert f"sim 3: FitsFormatError: {spiked} HDU 1 column Q_STOKES: absurd value 1e+20 at row 100" in err, err
     assert MapStore(path).failed == [3]
+
+
+def test_ctrl_c_during_ingest_counts_the_sims_of_every_store(tmp_path, datadir):
+    import signal
+    import subprocess
+    import sys
+
+    stores = {"cmb+noise": tmp_path / "maps.zarr", "noise": tmp_path / "noise.zarr"}
+    cfg_path = write_config(tmp_path / "run.yaml", run_config(datadir, stores, sims={"start": 0, "stop": NSIMS}))
+    proc = subprocess.Popen([sys.executable, "-c", SLOW_INGEST.format(config=cfg_path)], stderr=subprocess.PIPE,
+                            text=True)
+    wait_for_complete(proc, stores["noise"], 4)
+    proc.send_signal(signal.SIGINT)
+    err = proc.communicate(timeout=60)[1]
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    both = set(range(NSIMS)) - {MISSING}  # every store holds these, the noise store also MISSING
+    held = {kind: set(zarr.open_group(p, mode="r")["sim"][:][zarr.open_group(p, mode="r")["complete"][:]].tolist())
+            for kind, p in stores.items()}
+    done = len(set(range(NSIMS)) - (both - held["cmb+noise"]) - (set(range(NSIMS)) - held["noise"]))
+    assert f"interrupted; {done} of {NSIMS} sims done; rerun the same command to resume" in err, err

@@ -65,6 +65,8 @@ def test_append_equals_building_at_once(tmp_path):
     appended = build(tmp_path / "grown.zarr", range(60, 128))
     assert len(first) == 8 and appended == list(range(56, 128, 8))  # the partial chunk is rewritten whole
     assert_same_store(tmp_path / "once.zarr", tmp_path / "grown.zarr")
+    with pytest.raises(store.StoreMismatch, match="gap"):
+        build(tmp_path / "grown.zarr", range(130, 140))
 
 
 def test_kill_while_growing_the_store_is_repaired(tmp_path):
