@@ -20,6 +20,7 @@ from ensemble import kernels, sphere
 from ensemble.beams import gaussian_beam
 from ensemble.generators import GaussianSI, toy_spectrum
 from ensemble.masks import Footprint, galactic_cut
+from ensemble.patches import Patches
 from ensemble.statistics import Thresholds, kernel_arguments, measure
 from machine import describe
 
@@ -122,13 +123,17 @@ def main(repeats: int) -> None:
             print(f"naive vs fused, {label}, {dtype}: max relative difference {diff:.1e} (bin counts equal)")
             for level in (0, 2):  # JIT warm-up
                 kernels.fused_batch_tensors(*kernel_args(block[:1], footprint, thresholds, level))
-            fused, functionals = {}, {}
+            layout = Patches(nside=2, min_fraction=0.0).layout(footprint)  # 48 patches
+            for level in (0, 2):
+                kernels.fused_batch_tensors(*kernel_args(block[:1], footprint, thresholds, level), layout)
+            fused, functionals, local, local_functionals = {}, {}, {}, {}
             for n in (1, BATCH):
                 plain, full_args = kernel_args(first[:n], footprint, thresholds), kernel_args(block[:n], footprint,
                                                                                              thresholds, 2)
-                fused[n], functionals[n] = timed_together([lambda: kernels.fused_batch_tensors(*plain),
-                                                           lambda: kernels.fused_batch_tensors(*full_args)],
-                                                          3 * repeats, n)  # ~1 ms calls
+                fused[n], functionals[n], local[n], local_functionals[n] = timed_together(
+                    [lambda: kernels.fused_batch_tensors(*plain), lambda: kernels.fused_batch_tensors(*full_args),
+                     lambda: kernels.fused_batch_tensors(*plain, layout),
+                     lambda: kernels.fused_batch_tensors(*full_args, layout)], 3 * repeats, n)  # ~1 ms calls
             single_args = (*first[0], *naive_args(footprint, thresholds))
             naive = timed(lambda: naive_tensors(*single_args), repeats)
             measure(first[:1], footprint, thresholds)
@@ -136,6 +141,9 @@ def main(repeats: int) -> None:
             for name, n, (med, low) in (("fused kernel", 1, fused[1]), ("fused kernel", BATCH, fused[BATCH]),
                                         ("fused kernel + V0-V2", 1, functionals[1]),
                                         ("fused kernel + V0-V2", BATCH, functionals[BATCH]),
+                                        ("  + 48 patches", 1, local[1]), ("  + 48 patches", BATCH, local[BATCH]),
+                                        ("  + V0-V2 + 48 patches", 1, local_functionals[1]),
+                                        ("  + V0-V2 + 48 patches", BATCH, local_functionals[BATCH]),
                                         ("measure (xarray)", BATCH, full), ("naive numpy", 1, naive)):
                 rows.append((name, label, dtype, n, med, low, naive[0] / med))
 
@@ -161,10 +169,12 @@ def main(repeats: int) -> None:
           f"{'met' if worst_speedup >= TARGET_SPEEDUP else 'MISSED'}")
     pairs = [(a[5], b[5]) for a in kernel_rows for b in rows
              if b[0] == "fused kernel + V0-V2" and b[1:4] == a[1:4]]
-    worst_cost = max(b / a for a, b in pairs)
-    print(f"target fused kernel + V0-V2 <= {TARGET_FUNCTIONALS:g}x the alpha+D kernel (same footprint, dtype, "
-          f"batch; min times, timed in alternation): worst {worst_cost:.2f}x -> "
-          f"{'met' if worst_cost <= TARGET_FUNCTIONALS else 'MISSED'}")
+    for name in ("fused kernel + V0-V2", "  + 48 patches", "  + V0-V2 + 48 patches"):
+        pairs = [(a[5], b[5]) for a in kernel_rows for b in rows if b[0] == name and b[1:4] == a[1:4]]
+        worst_cost = max(b / a for a, b in pairs)
+        print(f"target {name.strip()} <= {TARGET_FUNCTIONALS:g}x the alpha+D kernel (same footprint, dtype, "
+              f"batch; min times, timed in alternation): worst {worst_cost:.2f}x -> "
+              f"{'met' if worst_cost <= TARGET_FUNCTIONALS else 'MISSED'}")
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import sys
 import warnings
@@ -382,8 +383,27 @@ def _positive(text: str) -> int:
     return value
 
 
+GC_THRESHOLD = 50_000
+"""Allocations between two collections of the youngest generation in the program (default 700)."""
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run a command; a failure is one line on stderr (exit 2), an interrupt exit 130."""
+    """Run a command; a failure is one line on stderr (exit 2), an interrupt exit 130.
+
+    Run as the program (``argv`` None), the process collects garbage less often (start-up
+    creates some 200,000 long-lived objects, which the default thresholds traverse again and
+    again: 0.3 s) and spares the objects it leaves at exit the collections of the
+    interpreter's shutdown (0.5–1 s after a measure)."""
+    if argv is None:
+        gc.set_threshold(GC_THRESHOLD, 10, 10)
+    try:
+        return _command(argv)
+    finally:
+        if argv is None:
+            gc.freeze()
+
+
+def _command(argv: list[str] | None) -> int:
     from .compute import Interrupted
 
     args = build_parser().parse_args(argv)

@@ -128,6 +128,22 @@ class ThresholdsConfig(_Model):
         return self
 
 
+class PatchesConfig(_Model):
+    """Patches of the local statistics: the pixels of a HEALPix grid of ``nside`` (a
+    partition), or with ``radius_deg`` discs around their centres; a patch is kept if at
+    least ``min_fraction`` of its pixels is unmasked."""
+
+    nside: int = Field(2, ge=1, description="HEALPix grid of the patches or of the disc centres (power of 2)")
+    radius_deg: float | None = Field(None, gt=0.0, lt=90.0, description="disc radius; default: the grid's pixels")
+    min_fraction: float = Field(0.5, ge=0.0, le=1.0)
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.nside & (self.nside - 1):
+            raise ValueError(f"patches nside {self.nside} is not a power of 2")
+        return self
+
+
 class MaskConfig(_Model):
     """``full-sky``; ``galactic-cut`` (|b| ≥ latitude_deg, 0 ≤ latitude_deg < 90; 0 is the
     full sky); ``file`` (a ``.npy`` bool or 0/1 RING map at the maps' Nside); ``fits`` (a
@@ -161,6 +177,8 @@ class MeasureConfig(_Model):
     thresholds: ThresholdsConfig = Field(default_factory=ThresholdsConfig)
     mask: MaskConfig = Field(default_factory=MaskConfig)
     directions_nside: int | None = Field(8, ge=1)
+    patches: PatchesConfig | None = Field(None, description="patches of the local statistics (alpha_local, "
+                                          "alpha_transported, D_local, ...); default: none")
     chunk_size: int | None = Field(None, ge=1, description="sims per result chunk; default 16")
     statistics: list[str] | None = Field(None, description="names of the table of statistics; default: alpha, "
                                          "trace, D (V2 needs maps with second derivatives)")

@@ -32,6 +32,9 @@ GROUP_NAME = r"[A-Za-z0-9_+-][A-Za-z0-9_.+-]*"
 PROVENANCE_KEYS = ("software", "command", "created", "config_hash")
 """Attributes that say how and when something was made, not what it holds: never compared."""
 
+ADDED_ATTRS = {"precision": "double"}
+"""Attributes recorded since a later version, with the value that a store made before holds."""
+
 
 def default_lmax(nside: int) -> int:
     """The band limit of a map of resolution ``nside``: 3·nside − 1."""

@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 
 from .conventions import ALL_FIELDS, FIELDS, SKY_FIELDS, digest
-from .sphere import alm_lmax, alm_ls, alm_size
+from .sphere import PRECISIONS, alm_lmax, alm_ls, alm_size
 
 ENTRY_POINT_GROUP = "ensemble.generators"
 
@@ -70,13 +70,16 @@ class MapGenerator:
     Subclasses set ``nside``, ``lmax``, ``root_seed`` and implement :meth:`alm` (or
     :meth:`draw`); :meth:`attrs` is recorded as provenance. ``fields``: the map fields drawn,
     :data:`~ensemble.conventions.FIELDS` or, with second derivatives,
-    :data:`~ensemble.conventions.ALL_FIELDS`.
+    :data:`~ensemble.conventions.ALL_FIELDS`; ``precision``: of the transforms,
+    ``"double"`` or ``"single"`` (:data:`~ensemble.sphere.PRECISIONS`; recorded when an
+    instance sets it).
     """
 
     nside: int
     lmax: int
     root_seed: int
     fields: tuple[str, ...] = FIELDS
+    precision: str = "double"
 
     def rng(self, sim: int) -> np.random.Generator:
         return np.random.default_rng([int(self.root_seed), int(sim)])
@@ -87,18 +90,16 @@ class MapGenerator:
 
     def draw(self, sim: int) -> np.ndarray:
         """Maps ``(nf, npix)`` float64 of :attr:`fields` (field, ∂θ, ∂φ/sinθ, …) of simulation ``sim``."""
-        from .sphere import synthesis_with_derivatives
-
-        return synthesis_with_derivatives(self.alm(sim), self.nside, second=self.fields == ALL_FIELDS)
+        return self.draw_batch([sim])[0]
 
     def draw_batch(self, sims, dtype=np.float64) -> np.ndarray:
-        """Maps ``(len(sims), nf, npix)`` in ``dtype`` (computed in float64, then cast), written
-        into one array with one scratch buffer for the whole batch."""
+        """Maps ``(len(sims), nf, npix)`` in ``dtype`` (computed in :attr:`precision`, then cast
+        if ``dtype`` differs), written into one array with one scratch buffer for the whole batch."""
         from .sphere import synthesis_with_derivatives
 
         alms = np.stack([self.alm(s) for s in sims])
-        return synthesis_with_derivatives(alms, self.nside, dtype=dtype, second=self.fields == ALL_FIELDS).reshape(
-            len(alms), len(self.fields), -1)
+        return synthesis_with_derivatives(alms, self.nside, dtype=dtype, second=self.fields == ALL_FIELDS,
+                                          precision=self.precision).reshape(len(alms), len(self.fields), -1)
 
     def attrs(self) -> dict:
         """Every parameter of the generator, taken from its instance attributes (numbers and
@@ -120,14 +121,21 @@ class MapGenerator:
 class GaussianSI(MapGenerator):
     """SI Gaussian maps from a spectrum ``cl`` (per l, any units) times the transfer ``bl``
     (beam × pixel window, default 1) up to ``lmax``; ``field``: what the maps are of (T, E or
-    B), recorded; ``second_derivatives``: draw :data:`~ensemble.conventions.ALL_FIELDS`."""
+    B), recorded; ``second_derivatives``: draw :data:`~ensemble.conventions.ALL_FIELDS`;
+    ``precision``: of the transforms, ``"double"`` or ``"single"`` (complex64 alms, float32
+    maps: α, D and V0–V2 within 1e-4 of double, but for the rare bins a pixel near an edge
+    leaves, as it does when double maps are stored in float32; ``tests/test_precision.py``),
+    recorded."""
 
     def __init__(self, cl: np.ndarray, nside: int, root_seed: int = 0, bl: np.ndarray | None = None,
                  lmax: int | None = None, name: str = "gaussian-si", units: str = "dimensionless",
-                 field: str = "E", second_derivatives: bool = False):
+                 field: str = "E", second_derivatives: bool = False, precision: str = "double"):
         if field not in SKY_FIELDS:
             raise ValueError(f"generator {name!r}: field {field!r}, expected one of {SKY_FIELDS}")
+        if precision not in PRECISIONS:
+            raise ValueError(f"generator {name!r}: precision {precision!r}, expected one of {list(PRECISIONS)}")
         self.field = field
+        self.precision = precision
         self.fields = ALL_FIELDS if second_derivatives else FIELDS
         self.nside = int(nside)
         self.lmax = int(lmax if lmax is not None else 3 * self.nside - 1)

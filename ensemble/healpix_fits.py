@@ -22,14 +22,21 @@ trusted and checked:
 Every assumption a reader makes (columns by position, an assumed unit, a doubtful ORDERING)
 is a line naming the file in ``attrs["notes"]`` (:func:`add_note`), so that it survives reads
 in worker threads or processes, where a warning would be lost.
+
+The wanted columns are read together in one sequential pass over the table's rows (memory:
+those columns, not the table); a NESTED column is gathered into RING order through a cached
+permutation. The values are exactly ``float64(value on disk) × unit factor``, as astropy's
+column access would give them.
 """
 
 from __future__ import annotations
 
+import os
 import re
 import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import ducc0
@@ -37,7 +44,7 @@ import numpy as np
 
 from . import sphere
 from .conventions import UNSEEN
-from .kernels import count_invalid, max_deviation
+from .kernels import BAD_LIMIT, max_deviation
 from .validation import bad_pixels
 
 __all__ = ["FitsFormatError", "FitsFormatWarning", "HealpixMaps", "BinaryMask", "add_note", "unit_factor", "open_fits",
@@ -91,17 +98,22 @@ ABSURD_INPUT = 1e6
 subsample) from the median is absurd: the file is corrupted."""
 
 
-def _check_plausible(col: np.ndarray, where: str) -> None:
+def _extremes(col: np.ndarray) -> tuple[float, float]:
+    """The smallest and largest value of a column (NaN if it holds one), as float64."""
+    return float(np.min(col)), float(np.max(col))
+
+
+def _check_plausible(col: np.ndarray, lo: float, hi: float, where: str) -> None:
     """FitsFormatError if a column holds a value beyond :data:`ABSURD_INPUT` robust standard
-    deviations (one pass, no temporaries; the scale from 10⁵ pixels)."""
+    deviations (the scale from 10⁵ pixels; the largest deviation is that of the extremes ``lo``,
+    ``hi`` of :func:`_extremes`, so the column is scanned again only to name the row)."""
     sample = np.asarray(col[:: max(1, col.size // 100_000)], dtype=np.float64)
     center = float(np.median(sample))
     scale = 1.4826 * float(np.median(np.abs(sample - center)))
-    if scale > 0:
+    if scale > 0 and max(hi - center, center - lo) > ABSURD_INPUT * scale:
         row, dev = max_deviation(col, center)
-        if dev > ABSURD_INPUT * scale:
-            raise FitsFormatError(f"{where}: absurd value {col[row]:.3g} at row {row} ({dev / scale:.2g} × the "
-                                  "column's robust std); a corrupted file?")
+        raise FitsFormatError(f"{where}: absurd value {col[row]:.3g} at row {row} ({dev / scale:.2g} × the "
+                              "column's robust std); a corrupted file?")
 
 
 @contextmanager
@@ -130,27 +142,74 @@ def open_fits(path):
         hdul.close()
 
 
-def _read_column(path, table, i: int, block_bytes: int = 1 << 24) -> np.ndarray:
-    """Column ``i`` of a binary table HDU as a native 1-D array, read from the file in row
-    blocks (memory: the column plus one block, not the whole table as a memory map would)."""
-    col = table.columns[i]
-    fmt, offset = table.columns.dtype.fields[col.name][:2]
-    if col.bscale not in (None, 1) or col.bzero not in (None, 0) or fmt.kind != "f":
-        raw = table.data.field(i)
-        return np.asarray(raw, dtype=raw.dtype.newbyteorder("=")).ravel()
-    row_bytes, nrows = int(table.header["NAXIS1"]), int(table.header["NAXIS2"])
-    disk = np.dtype({"names": ["v"], "formats": [fmt.newbyteorder(">")], "offsets": [offset], "itemsize": row_bytes})
-    out = np.empty((nrows, *fmt.shape), dtype=fmt.base.newbyteorder("="))
-    step = max(1, block_bytes // row_bytes)
-    with open(path, "rb") as f:
-        f.seek(table._data_offset)
-        for lo in range(0, nrows, step):
-            n = min(step, nrows - lo)
-            buf = f.read(n * row_bytes)
-            if len(buf) < n * row_bytes:
-                raise EOFError(f"file ends at row {lo + len(buf) // row_bytes} of {nrows}")
-            out[lo:lo + n] = np.frombuffer(buf, dtype=disk, count=n)["v"]
-    return out.ravel()
+def _read_columns(path, table, idx, block_bytes: int = 1 << 24) -> list[np.ndarray]:
+    """Columns ``idx`` of a binary table HDU as native 1-D arrays in the file's precision.
+
+    Unscaled float columns (TFORMn ``E``, ``D`` or vectors such as ``1024E``) are read together
+    in one sequential pass over the rows, ``block_bytes`` at a time (memory: the columns plus
+    one block, not a memory map of the whole table); scaled (TSCALn/TZEROn) or non-float
+    columns through astropy."""
+    cols, fields = table.columns, table.columns.dtype.fields
+    out, direct = [], {}
+    for k, i in enumerate(idx):
+        fmt, offset = fields[cols[i].name][:2]
+        if cols[i].bscale not in (None, 1) or cols[i].bzero not in (None, 0) or fmt.kind != "f":
+            values = table.data.field(i)
+            out.append(np.array(values, dtype=values.dtype.newbyteorder("=")))  # a copy: the map is closed
+        else:
+            direct[k] = fmt, offset
+            out.append(None)
+    if direct:
+        row_bytes, nrows = int(table.header["NAXIS1"]), int(table.header["NAXIS2"])
+        disk = np.dtype({"names": [f"c{k}" for k in direct], "itemsize": row_bytes,  # the rows on disk
+                         "formats": [fmt.newbyteorder(">") for fmt, _ in direct.values()],
+                         "offsets": [offset for _, offset in direct.values()]})
+        for k, (fmt, _) in direct.items():
+            out[k] = np.empty((nrows, *fmt.shape), dtype=fmt.base.newbyteorder("="))
+        step = max(1, block_bytes // row_bytes)
+        buf = np.empty(min(step, nrows) * row_bytes, np.uint8)
+        with open(path, "rb") as f:
+            if hasattr(os, "posix_fadvise"):  # a longer read-ahead
+                os.posix_fadvise(f.fileno(), table._data_offset, nrows * row_bytes, os.POSIX_FADV_SEQUENTIAL)
+            f.seek(table._data_offset)
+            for lo in range(0, nrows, step):
+                n = min(step, nrows - lo)
+                got = f.readinto(buf[: n * row_bytes])
+                if got < n * row_bytes:
+                    raise EOFError(f"file ends at row {lo + got // row_bytes} of {nrows}")
+                rows = buf[: n * row_bytes].view(disk)
+                for k in direct:
+                    out[k][lo:lo + n] = rows[f"c{k}"]
+    return [a.ravel() for a in out]
+
+
+@lru_cache(maxsize=2)
+def _nested_rows(nside: int) -> np.ndarray:
+    """The row of a NESTED table that holds each RING pixel, ``(npix,)`` int32 (int64 above
+    Nside 8192); cached (at Nside 2048: 200 MB, made in 1 s)."""
+    npix = sphere.nside_to_npix(nside)
+    base = ducc0.healpix.Healpix_Base(nside, "RING")
+    rows = np.empty(npix, np.int32 if npix <= np.iinfo(np.int32).max else np.int64)
+    step = 1 << 20
+    for lo in range(0, npix, step):
+        rows[lo:lo + step] = base.ring2nest(np.arange(lo, min(lo + step, npix), dtype=np.int64))
+    rows.flags.writeable = False
+    return rows
+
+
+def _to_ring(rows: np.ndarray, ordering: str, out: np.ndarray, factor: float = 1.0) -> np.ndarray:
+    """A column's ``rows`` ``(npix,)`` (in the file's ``ordering``) times ``factor`` as a RING
+    map in ``out`` (float64 ``(npix,)``): values ``float64(row) * factor``, exactly. A NESTED
+    column is gathered through :func:`_nested_rows` in blocks (sequential writes)."""
+    if ordering == "RING":
+        return np.multiply(rows, factor, out=out, dtype=out.dtype)
+    source = _nested_rows(sphere.npix_to_nside(rows.size))
+    step = 1 << 18
+    buf = np.empty(min(step, rows.size), rows.dtype)
+    for lo in range(0, rows.size, step):
+        block = np.take(rows, source[lo:lo + step], out=buf[: min(step, rows.size - lo)], mode="clip")
+        np.multiply(block, factor, out=out[lo:lo + step], dtype=out.dtype)
+    return out
 
 
 def _keyword(hdul, hdu: int, key: str):
@@ -283,28 +342,6 @@ def read_healpix(path, wanted, *, hdu: int | None = None, convert_units: bool = 
             if value is not None and str(value).strip().upper() != ok:
                 raise FitsFormatError(f"{where}: keyword {key} = {value!r}, expected {ok!r} (full-sky HEALPix map)")
 
-        def column(i):  # in the file's precision, native byte order
-            try:
-                return _read_column(path, table, i)
-            except Exception as exc:  # noqa: BLE001
-                raise FitsFormatError(f"{where}: cannot read column {names[i]} "
-                                      f"({type(exc).__name__}: {exc}); truncated file?") from exc
-
-        first_col = column(idx[0])
-        npix = first_col.size
-        nside_key = _keyword(hdul, hdu, "NSIDE")
-        try:
-            nside = sphere.npix_to_nside(npix)
-        except ValueError:
-            raise FitsFormatError(f"{where}: column {names[idx[0]]} has {npix} pixels, not 12·Nside² "
-                                  f"(header NSIDE = {nside_key})") from None
-        if nside_key is not None and int(nside_key) != nside:
-            raise FitsFormatError(f"{where}: header NSIDE = {nside_key} but the columns hold {npix} pixels (Nside {nside})")
-        if expect_nside is not None and nside != int(expect_nside):
-            raise FitsFormatError(f"{where}: Nside {nside}, expected {expect_nside}")
-        first, last = _keyword(hdul, hdu, "FIRSTPIX"), _keyword(hdul, hdu, "LASTPIX")
-        if (first is not None and int(first) != 0) or (last is not None and int(last) != npix - 1):
-            raise FitsFormatError(f"{where}: FIRSTPIX/LASTPIX = {first}/{last}, expected 0/{npix - 1} (full sky)")
         factors, units = [], []
         for i in idx:
             unit = table.columns[i].unit
@@ -315,34 +352,55 @@ def read_healpix(path, wanted, *, hdu: int | None = None, convert_units: bool = 
                 raise FitsFormatError(f"{where}: column {names[i]} has no unit (TUNIT{i + 1}); expected K_CMB or uK_CMB")
             factors.append(unit_factor(unit, f"{where} column {names[i]} (TUNIT{i + 1})") if convert_units else 1.0)
             units.append(unit)
+        try:  # in the file's precision and ordering, native byte order
+            cols = _read_columns(path, table, idx)
+        except Exception as exc:  # noqa: BLE001
+            raise FitsFormatError(f"{where}: cannot read column(s) {', '.join(attrs['columns'])} "
+                                  f"({type(exc).__name__}: {exc}); truncated file?") from exc
+        npix = cols[0].size
+        nside_key = _keyword(hdul, hdu, "NSIDE")
+        try:
+            nside = sphere.npix_to_nside(npix)
+        except ValueError:
+            raise FitsFormatError(f"{where}: column {names[idx[0]]} has {npix} pixels, not 12·Nside² "
+                                  f"(header NSIDE = {nside_key})") from None
+        if any(c.size != npix for c in cols):
+            raise FitsFormatError(f"{where}: columns {attrs['columns']} hold {[c.size for c in cols]} values, "
+                                  "expected one pixel each per row")
+        if nside_key is not None and int(nside_key) != nside:
+            raise FitsFormatError(f"{where}: header NSIDE = {nside_key} but the columns hold {npix} pixels (Nside {nside})")
+        if expect_nside is not None and nside != int(expect_nside):
+            raise FitsFormatError(f"{where}: Nside {nside}, expected {expect_nside}")
+        first, last = _keyword(hdul, hdu, "FIRSTPIX"), _keyword(hdul, hdu, "LASTPIX")
+        if (first is not None and int(first) != 0) or (last is not None and int(last) != npix - 1):
+            raise FitsFormatError(f"{where}: FIRSTPIX/LASTPIX = {first}/{last}, expected 0/{npix - 1} (full sky)")
         found = {key: _keyword(hdul, hdu, key) for key in keywords}
-        # one column at a time: peak memory is the output plus one column
-        maps = np.empty((len(idx), npix))
-        bad_any = np.zeros(npix, bool)
-        for k, i in enumerate(idx):
-            col = first_col if k == 0 else column(i)
-            if count_invalid(col):  # UNSEEN = BAD_DATA = -1.6375e30, NaN, inf
-                bad = bad_pixels(col)
-                if not allow_unseen:
-                    raise FitsFormatError(f"{where}: {int(bad.sum())} UNSEEN/NaN pixel(s) in column {names[i]} "
-                                          f"(UNSEEN = {UNSEEN:g}); pass allow_unseen=True to mask them")
-                col[bad] = 0.0
-                bad_any |= bad
-            if convert_units:
-                _check_plausible(col, f"{where} column {names[i]}")
-            if k == 0:
-                _check_ordering(col, ordering, where, attrs)
-            if ordering == "NESTED":
-                sphere.nest_to_ring(col, out=maps[k], scale=factors[k])
-            else:
-                np.multiply(col, factors[k], out=maps[k], dtype=np.float64)
-            del col
-        first_col = None
-    if ordering == "NESTED":
-        bad_any = sphere.nest_to_ring(bad_any)
+    # one column at a time into the output, each freed once converted
+    maps = np.empty((len(idx), npix))
+    bad_any = None
+    for k, i in enumerate(idx):
+        col, cols[k] = cols[k], None
+        lo, hi = _extremes(col)
+        if not -BAD_LIMIT < lo <= hi < BAD_LIMIT:  # UNSEEN = BAD_DATA = -1.6375e30, NaN, inf
+            bad = bad_pixels(col)
+            if not allow_unseen:
+                raise FitsFormatError(f"{where}: {int(bad.sum())} UNSEEN/NaN pixel(s) in column {names[i]} "
+                                      f"(UNSEEN = {UNSEEN:g}); pass allow_unseen=True to mask them")
+            col[bad] = 0.0
+            bad_any = bad if bad_any is None else bad_any | bad
+            lo, hi = _extremes(col)
+        if convert_units:
+            _check_plausible(col, lo, hi, f"{where} column {names[i]}")
+        if k == 0:
+            _check_ordering(col, ordering, where, attrs)
+        _to_ring(col, ordering, maps[k], factors[k])
+        del col
+    if bad_any is not None and ordering == "NESTED":
+        bad_any = bad_any[_nested_rows(nside)]
     attrs.update({"ordering_in": ordering, "nside_in": nside, "units_in": units,
-                  "units": "uK_CMB" if convert_units else (units[0] or ""), "n_unseen": int(bad_any.sum())})
-    return HealpixMaps(maps, nside, bad_any if bad_any.any() else None, attrs, found)
+                  "units": "uK_CMB" if convert_units else (units[0] or ""),
+                  "n_unseen": 0 if bad_any is None else int(bad_any.sum())})
+    return HealpixMaps(maps, nside, bad_any, attrs, found)
 
 
 def healpix_nside(path, hdu: int | None = None) -> int:

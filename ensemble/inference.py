@@ -19,6 +19,9 @@ Combination over thresholds
     calibrated combined p-value ranks the data's Fisher statistic among the simulations' own
     Fisher statistics, each simulation's per-threshold p-values computed against the other
     N − 1 simulations with the same estimator; it holds whatever the threshold correlations.
+Local statistics (a ``patch`` dim)
+    The same per patch, and a whole-sky p calibrated on the simulations' own smallest patch
+    p (:func:`local_inference`).
 """
 
 from __future__ import annotations
@@ -49,24 +52,33 @@ def check_compatible(observed: xr.Dataset, sims: xr.Dataset) -> None:
 
 
 def _limits_index(values: np.ndarray) -> np.ndarray:
-    """(median, low, high) by the index recipe along the last axis: ``(..., 3)``."""
+    """(median, low, high) by the index recipe along the last axis over the finite values
+    (NaN sort last): ``(..., 3)``, NaN where none is finite."""
     s = np.sort(values, axis=-1)
-    n = s.shape[-1]
-    mid, half = n // 2, int(round(0.34 * n))
-    return np.stack([s[..., mid], s[..., max(mid - half, 0)], s[..., min(mid + half, n - 1)]], -1)
+    n = np.sum(np.isfinite(s), axis=-1, keepdims=True) if np.isnan(s[..., -1]).any() else s.shape[-1]
+    mid, half = n // 2, np.round(0.34 * np.asarray(n)).astype(np.int64)
+    index = np.stack(np.broadcast_arrays(mid, np.maximum(mid - half, 0), np.minimum(mid + half, n - 1)), -1)
+    if np.ndim(n) == 0:
+        return s[..., index.ravel()]
+    out = np.take_along_axis(s, np.maximum(index[..., 0, :], 0), axis=-1)
+    return np.where(n > 0, out, np.nan)
 
 
 def _limits_quantile(values: np.ndarray) -> np.ndarray:
-    return np.moveaxis(np.quantile(values, [0.5, 0.16, 0.84], axis=-1), 0, -1)
+    quantile = np.nanquantile if np.isnan(values).any() else np.quantile
+    return np.moveaxis(quantile(values, [0.5, 0.16, 0.84], axis=-1), 0, -1)
 
 
 def _p_lower(observed: np.ndarray, sims: np.ndarray, estimator: str) -> np.ndarray:
-    """p of a simulation below the data, along the last axis of ``sims``."""
-    observed = observed[..., None]
-    n = sims.shape[-1]
-    if estimator == "add-one":
-        return (np.sum(sims <= observed, axis=-1) + 1.0) / (n + 1.0)
-    return np.sum(sims < observed, axis=-1) / n
+    """p of a simulation below the data, along the last axis of ``sims``, among the finite
+    simulations; NaN where the data is NaN."""
+    n = np.sum(~np.isnan(sims), axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        if estimator == "add-one":
+            p = (np.sum(sims <= observed[..., None], axis=-1) + 1.0) / (n + 1.0)
+        else:
+            p = np.sum(sims < observed[..., None], axis=-1) / n
+    return np.where(np.isnan(observed), np.nan, p)
 
 
 def _reduce(observed: xr.DataArray, sims: xr.DataArray, *, tail: str, estimator: str, limits: str) -> xr.DataArray:
@@ -100,6 +112,68 @@ def _loo_fisher(values: np.ndarray, estimator: str) -> np.ndarray:
         p = below / (n - 1)
     with np.errstate(divide="ignore"):
         return -2.0 * np.log(p).sum(axis=1)
+
+
+def _pooled_p(values: np.ndarray) -> np.ndarray:
+    """p (of a lower value) of every member of a pooled ensemble against the others, along
+    axis 0 of ``values (n, ...)``: (#{others ≤ it} + 1) / n, ties counted against it."""
+    return scipy.stats.rankdata(values, axis=0, method="max") / values.shape[0]
+
+
+def _patch_statistics(pooled: np.ndarray, finite: np.ndarray) -> np.ndarray:
+    """The statistic ``(n, npatch)`` of every member of a pooled ensemble in every patch
+    (larger: more extreme), from ``pooled (n, npatch[, nnu])`` (lower: more extreme) and
+    ``finite (npatch[, nnu])``, where every member is finite: minus the value, or the Fisher
+    statistic of the finite thresholds (each threshold's p the rank of the value)."""
+    if pooled.ndim == 2:
+        return -pooled
+    p = _pooled_p(np.where(finite, pooled, 0.0))
+    return -2.0 * np.where(finite, np.log(p), 0.0).sum(axis=-1)
+
+
+def local_inference(observed: xr.DataArray, sims: xr.DataArray, *, tail: str = "lower",
+                    nu_range: tuple[float, float] = (-2.0, 2.0)) -> xr.Dataset:
+    """p-values per patch and the calibrated whole-sky p of a local statistic.
+
+    observed ``(patch[, nu])``, sims ``(sim, patch[, nu])``. The data and the N simulations are
+    pooled and treated alike, so that under the null the data's numbers are distributed as any
+    simulation's. In every patch a statistic ranks the members: with ``nu``, the Fisher
+    statistic over the thresholds of ``nu_range`` finite for every member (each threshold's p
+    the rank of the value), else the value. A patch's p is the rank of the data's statistic
+    ((k + 1)/(N + 1), k simulations at least as extreme). The whole-sky ("anywhere on the
+    sky") p ranks the data's smallest nominal patch p, Φ(−z) of the statistic standardised over
+    the members (which, unlike a rank, does not saturate at 1/(N + 1)), among every member's
+    smallest: the look-elsewhere effect is calibrated by the ensemble. Returns
+    ``patch_p(patch)``, ``global_p``, ``global_patch`` (the patch of the smallest nominal p)
+    and, with ``nu``, ``patch_thresholds(patch)`` (thresholds combined).
+    """
+    sign = 1.0 if tail == "lower" else -1.0
+    if "nu" in observed.dims:
+        observed, sims = observed.sel(nu=slice(*nu_range)), sims.sel(nu=slice(*nu_range))
+    pooled = sign * np.concatenate([np.asarray(observed.transpose("patch", ...).values, np.float64)[None],
+                                    np.asarray(sims.transpose("sim", "patch", ...).values, np.float64)])
+    finite = np.isfinite(pooled).all(axis=0)
+    used = finite.any(axis=-1) if finite.ndim == 2 else finite
+    if not used.any():
+        raise ValueError(f"{observed.name}: no patch has a finite value in the data and every simulation")
+    n = pooled.shape[0]
+    stat = _patch_statistics(pooled, finite)
+    patch_p = np.where(used, np.sum(stat >= stat[0], axis=0) / n, np.nan)
+    spread = stat.std(axis=0)
+    z = np.where(used & (spread > 0), (stat - stat.mean(axis=0)) / np.where(spread > 0, spread, 1.0), -np.inf)
+    largest = z.max(axis=1)
+    global_p = np.sum(largest >= largest[0]) / n
+    out = xr.Dataset(
+        {"patch_p": ("patch", patch_p, {"long_name": "p of each patch against the simulations (thresholds combined)"}),
+         "global_p": ((), global_p, {"long_name": "whole-sky p: the smallest nominal patch p, calibrated on the "
+                                                  "simulations' own smallest"}),
+         "global_patch": ((), observed.patch.values[int(np.argmax(z[0]))],
+                          {"long_name": "the patch of the smallest nominal p"})},
+        coords={"patch": observed.patch.values},
+    )
+    if finite.ndim == 2:
+        out["patch_thresholds"] = ("patch", finite.sum(axis=-1), {"long_name": "thresholds combined"})
+    return out
 
 
 def combine_thresholds(
@@ -206,7 +280,9 @@ def infer(
     combined p-values over ``nu_range`` (``alpha_fisher_p``, ``alpha_calibrated_p``,
     ``alpha_fisher_statistic``, ``alpha_fisher_ks``), the threshold correlation matrix
     ``alpha_correlation(nu, nu_)`` and, if ``beta``, the Beta fits per threshold (``beta_a``,
-    ``beta_b``, ``beta_ks``, ``beta_ks_p``). Scalar coordinates record the method choices.
+    ``beta_b``, ``beta_ks``, ``beta_ks_p``); for local statistics (dim ``patch``), the p per
+    patch and the whole-sky p (:func:`local_inference`: ``alpha_local_patch_p(patch)``,
+    ``alpha_local_global_p``, ``alpha_local_global_patch``, …). Scalar coordinates record the method choices.
     Lazy where the inputs are dask-backed (but for the flags ``complete``, read at once) unless
     ``combine``, which loads the (small) tables.
     """
@@ -237,4 +313,7 @@ def infer(
         out[f"{stat.name}_correlation"] = threshold_correlation(sims[stat.name])
     for stat in (s for s in stats if s.beta and beta):
         out = out.merge(beta_fit(sims[stat.name]), join="left")
+    for stat in (s for s in stats if "patch" in s.dims):
+        parts = local_inference(observed[stat.name], sims[stat.name], tail=stat.tail, nu_range=nu_range)
+        out = out.merge(parts.rename({k: f"{stat.name}_{k}" for k in parts.data_vars}))
     return out

@@ -17,6 +17,8 @@ components: ``[xx, yy, zz, xy, xz, yz]``.
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
@@ -68,8 +70,17 @@ def masked_moments(u, runs):
                 d = block[j] - shift
                 s[j] += d
                 s2[j] += d * d
-    m = s.sum() / n
-    return shift + m, np.sqrt(max(s2.sum() / n - m * m, 0.0))
+    m = _total(s) / n
+    return shift + m, math.sqrt(max(_total(s2) / n - m * m, 0.0))
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _total(values):
+    """Σ values in order (as ``ndarray.sum`` in numba, without compiling its generic form)."""
+    total = 0.0
+    for j in range(values.size):
+        total += values[j]
+    return total
 
 
 @_jit
@@ -104,11 +115,54 @@ def _add_to_bin(sums, i, a, b, c):
     sums[i, 3] += 1.0
 
 
+@numba.njit(nogil=True, cache=True, inline="always")
+def _add_to_patch(lsums, p, i, a, b, c, q, u):
+    """Add one pixel's W1 terms (a, b, c), a count of 1 and its transported traceless part
+    (q, u) to row i of patch p of ``lsums (npatch, nbin, 6)``."""
+    lsums[p, i, 0] += a
+    lsums[p, i, 1] += b
+    lsums[p, i, 2] += c
+    lsums[p, i, 3] += 1.0
+    lsums[p, i, 4] += q
+    lsums[p, i, 5] += u
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _add_d(ld, patch, w, gx, gy, gz, m):
+    """Add the D terms w g gᵀ of the first m pixels of a block (gradient 3-vectors gx, gy, gz)
+    to the rows ``patch`` of ``ld (npatch, 6)``, summing runs of one patch in registers."""
+    p = patch[0]
+    a0, a1, a2, a3, a4, a5 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    for j in range(m):
+        if patch[j] != p:
+            ld[p, 0] += a0
+            ld[p, 1] += a1
+            ld[p, 2] += a2
+            ld[p, 3] += a3
+            ld[p, 4] += a4
+            ld[p, 5] += a5
+            a0, a1, a2, a3, a4, a5 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+            p = patch[j]
+        wx, wy = w[j] * gx[j], w[j] * gy[j]
+        a0 += wx * gx[j]
+        a1 += wy * gy[j]
+        a2 += w[j] * gz[j] * gz[j]
+        a3 += wx * gy[j]
+        a4 += wx * gz[j]
+        a5 += wy * gz[j]
+    ld[p, 0] += a0
+    ld[p, 1] += a1
+    ld[p, 2] += a2
+    ld[p, 3] += a3
+    ld[p, 4] += a4
+    ld[p, 5] += a5
+
+
 @_jit
 def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, domega, tensor, counts, dtensor,
-                      above=None, second=None, curvature=None):
+                      above=None, second=None, curvature=None, local=None):
     """Accumulate the CMT and D tensors of one map (outputs are overwritten) and, when asked,
-    the scalar Minkowski sums.
+    the scalar Minkowski sums, over the whole footprint or, with ``local``, per patch.
 
     u, u_theta, u_phi: (npix,) field, ∂u/∂θ, (1/sinθ)∂u/∂φ (RING); runs: (nrun, 2) [first,
     stop) pixel ranges of the unmasked pixels, each within one ring, in increasing order;
@@ -118,6 +172,13 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
     per bin, dtensor (6,); above (nnu,) int64 or None: the unmasked pixels with rescaled value
     x ≥ ν_i; second (3, npix) [u_;θθ, u_;φφ, u_;θφ] or None, with curvature (nnu,) or None:
     ``ΔΩ/Δν Σ_bin κ|∇x|``, κ|∇x| = (2 x_;θ x_;φ x_;θφ − x_;θ² x_;φφ − x_;φ² x_;θθ)/|∇x|².
+    local: None or disjoint patches ``(patch (n,), rotation (2, n), ltensor (npatch, nnu, 3),
+    lqu (npatch, nnu, 2), lcounts (npatch, nnu), ldtensor (npatch, 6), labove (npatch, nnu),
+    lcurvature (npatch, nnu))``: the patch of every unmasked pixel (each pixel in one), the
+    (cos 2β, sin 2β) of its transport to the patch centre (:mod:`ensemble.patches`), and the
+    outputs above per patch, with lqu the traceless part (a − b, −2c) of W1 rotated by −2β
+    (in the transported frame); labove and lcurvature only with above and curvature. The
+    global outputs are then the sums over the patches.
     Each optional output is compiled in only when given (numba prunes the branches on None).
     Returns the (mean, std) used to rescale the field and the count of NaN, infinite or UNSEEN
     values among the maps at the unmasked pixels; if that count is not 0 or the std is 0,
@@ -134,9 +195,12 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
     inv_step = (nnu - 1) / (nu[-1] - nu[0]) if nnu > 1 else 0.0
     start = nu[0] + half
     inv_std = 1.0 / std
-    padded = np.full(nnu + 3, np.inf)  # padded[i + 1] = nu[i], -inf before the first
+    padded = np.empty(nnu + 3)  # padded[i + 1] = nu[i], -inf before the first, +inf after the last
     padded[0] = -np.inf
-    padded[1:nnu + 1] = nu
+    for i in range(nnu):  # (element loops: an array assignment would compile numba's shape errors)
+        padded[i + 1] = nu[i]
+    padded[nnu + 1] = np.inf
+    padded[nnu + 2] = np.inf
     xs, ta, tb, tc = np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK)
     values, tk = np.empty(BLOCK), np.empty(BLOCK)
     guess = np.empty(BLOCK, np.int64)
@@ -146,6 +210,14 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
     #                                last row takes pixels in no bin
     ksum = np.zeros(nnu + 1)  # per bin: Σ κ|∇u| (last row: pixels in no bin)
     below = np.zeros(nnu + 1, np.int64)  # below[k]: pixels with exactly k thresholds ≤ x
+    if local is not None:
+        patch_of, rotation = local[0], local[1]
+        npatch = local[2].shape[0]
+        lsums = np.zeros((npatch, nnu + 1, 6))  # per patch, as sums, and the transported traceless part
+        lk = np.zeros((npatch, nnu + 1))
+        lbelow = np.zeros((npatch, nnu + 1), np.int64)
+        ld = np.zeros((npatch, 6))
+        gxs, gys, gzs = np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK)
     cos_phi, sin_phi = azimuth[0], azimuth[1]
     nbad = 0
     k = 0  # index of the block's first pixel among the unmasked ones
@@ -156,6 +228,8 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
             m = min(BLOCK, stop - first)
             ub, thb, phb = u[first:first + m], u_theta[first:first + m], u_phi[first:first + m]
             cb, sb, wb = cos_phi[k:k + m], sin_phi[k:k + m], weights[k:k + m]
+            if local is not None:
+                pb, c2b, s2b = patch_of[k:k + m], rotation[0, k:k + m], rotation[1, k:k + m]
             k += m
             if second is not None:
                 s11, s22, s12 = second[0, first:first + m], second[1, first:first + m], second[2, first:first + m]
@@ -169,16 +243,19 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
                 gx = gt * ct * c - gp * s
                 gy = gt * ct * s + gp * c
                 gz = -gt * st
-                wx, wy = w * gx, w * gy
-                dxx[j] += wx * gx
-                dyy[j] += wy * gy
-                dzz[j] += w * gz * gz
-                dxy[j] += wx * gy
-                dxz[j] += wx * gz
-                dyz[j] += wy * gz
+                if local is None:
+                    wx, wy = w * gx, w * gy
+                    dxx[j] += wx * gx
+                    dyy[j] += wy * gy
+                    dzz[j] += w * gz * gz
+                    dxy[j] += wx * gy
+                    dxz[j] += wx * gz
+                    dyz[j] += wy * gz
+                else:
+                    gxs[j], gys[j], gzs[j] = gx, gy, gz
                 # W1 terms, |∇u|^-1 (gp², gt², gt gp), and the bin coordinate
                 g2 = gt * gt + gp * gp
-                inv = 1.0 / np.sqrt(g2)
+                inv = 1.0 / math.sqrt(g2)
                 ta[j] = inv * gp * gp
                 tb[j] = inv * gt * gt
                 tc[j] = inv * gt * gp
@@ -193,37 +270,88 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
                     tk[j] = (2.0 * gt * gp * h12 - gt * gt * h22 - gp * gp * h11) * (inv * inv)
                 x = x if (g2 > 0.0 and abs(x) < FAR) else FAR
                 xs[j] = x
-                guess[j] = min(max(int(np.floor(min(max((x - start) * inv_step, -1.0), float(nnu)))) + 1, 0), nnu)
+                guess[j] = min(max(int(math.floor(min(max((x - start) * inv_step, -1.0), float(nnu)))) + 1, 0), nnu)
             for j in range(m):
                 x, i = xs[j], guess[j]
+                if local is not None:
+                    p = pb[j]
+                    re, im = ta[j] - tb[j], -2.0 * tc[j]  # e^{-2iβ} ((a − b) − 2ic)
+                    q, uq = re * c2b[j] + im * s2b[j], im * c2b[j] - re * s2b[j]
                 if x - padded[i] >= half and x - padded[i + 1] < half and x - padded[i + 2] < -half:
                     # the guess is right and x lies in bin i or in none (the spare last row)
                     row = i if x - padded[i + 1] >= -half else nnu
-                    _add_to_bin(sums, row, ta[j], tb[j], tc[j])
-                    if curvature is not None:
-                        ksum[row] += tk[j]
+                    if local is None:
+                        _add_to_bin(sums, row, ta[j], tb[j], tc[j])
+                        if curvature is not None:
+                            ksum[row] += tk[j]
+                    else:
+                        _add_to_patch(lsums, p, row, ta[j], tb[j], tc[j], q, uq)
+                        if curvature is not None:
+                            lk[p, row] += tk[j]
                     if above is not None:
                         # ν_(i-1) < x < ν_(i+1): i or i + 1 thresholds are ≤ x
                         if values[j] == x:
-                            below[i + 1 if x >= padded[i + 1] else i] += 1
+                            if local is None:
+                                below[i + 1 if x >= padded[i + 1] else i] += 1
+                            else:
+                                lbelow[p, i + 1 if x >= padded[i + 1] else i] += 1
                         else:
-                            below[_thresholds_below(values[j], nu, i)] += 1
+                            if local is None:
+                                below[_thresholds_below(values[j], nu, i)] += 1
+                            else:
+                                lbelow[p, _thresholds_below(values[j], nu, i)] += 1
                     continue
                 if above is not None:
-                    below[_thresholds_below(values[j], nu, i)] += 1
+                    if local is None:
+                        below[_thresholds_below(values[j], nu, i)] += 1
+                    else:
+                        lbelow[p, _thresholds_below(values[j], nu, i)] += 1
                 i = _first_bin(x, nu, half, i)
                 while i < nnu and x - nu[i] >= -half:
-                    _add_to_bin(sums, i, ta[j], tb[j], tc[j])
-                    if curvature is not None:
-                        ksum[i] += tk[j]
+                    if local is None:
+                        _add_to_bin(sums, i, ta[j], tb[j], tc[j])
+                        if curvature is not None:
+                            ksum[i] += tk[j]
+                    else:
+                        _add_to_patch(lsums, p, i, ta[j], tb[j], tc[j], q, uq)
+                        if curvature is not None:
+                            lk[p, i] += tk[j]
                     i += 1
+            if local is not None:  # D per patch: consecutive pixels mostly share one
+                _add_d(ld, pb, wb, gxs, gys, gzs, m)
+    if local is not None:  # the global sums are the patches' sums
+        ltensor, lqu, lcounts, ldtensor, labove, lcurvature = local[2], local[3], local[4], local[5], local[6], local[7]
+        lnorm = domega / (16.0 * np.pi * dnu) * inv_std
+        for p in range(npatch):
+            for i in range(nnu):
+                for c in range(3):
+                    ltensor[p, i, c] = lnorm * lsums[p, i, c]
+                    sums[i, c] += lsums[p, i, c]
+                lqu[p, i, 0] = lnorm * lsums[p, i, 4]
+                lqu[p, i, 1] = lnorm * lsums[p, i, 5]
+                lcounts[p, i] = int(lsums[p, i, 3])
+                sums[i, 3] += lsums[p, i, 3]
+            for c in range(6):
+                ldtensor[p, c] = ld[p, c] * inv_std * inv_std
+                d[c, 0] += ld[p, c]
+            if above is not None:
+                n = 0
+                for i in range(nnu - 1, -1, -1):
+                    n += lbelow[p, i + 1]
+                    labove[p, i] = n
+                for i in range(nnu + 1):
+                    below[i] += lbelow[p, i]
+            if curvature is not None:
+                for i in range(nnu):
+                    lcurvature[p, i] = domega / dnu * inv_std * lk[p, i]
+                    ksum[i] += lk[p, i]
     norm = domega / (16.0 * np.pi * dnu) * inv_std
     for i in range(nnu):
         for c in range(3):
             tensor[i, c] = norm * sums[i, c]
         counts[i] = int(sums[i, 3])
     for c in range(6):
-        dtensor[c] = d[c].sum() * inv_std * inv_std
+        dtensor[c] = _total(d[c]) * inv_std * inv_std
     if above is not None:
         n = 0
         for i in range(nnu - 1, -1, -1):
@@ -235,37 +363,49 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
     return mean, std, nbad
 
 
-@_jit
-def fused_batch_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, functionals=0):
+def fused_batch_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, functionals=0, patches=None):
     """:func:`fused_map_tensors` over a batch ``maps (nsim, nf, npix)`` = [u, u_;θ, u_;φ, …] per
     map (C-contiguous, so that every map is read as contiguous rows). functionals: 0, the
     tensors alone; 1, also the V0 sums; 2, also the V2 sums (nf = 6: [u, u_;θ, u_;φ, u_;θθ,
-    u_;φφ, u_;θφ]).
+    u_;φφ, u_;θφ]). patches: None or a :class:`ensemble.patches.Layout`, whose groups of
+    disjoint patches are each summed in one pass (the first pass gives the global sums too).
+    Only the kernel variant asked for is compiled.
 
     Returns tensor (nsim, nnu, 3), counts (nsim, nnu), dtensor (nsim, 6), moments
     (nsim, 3) = [mean, std, number of invalid pixels], above (nsim, nnu) int64 and curvature
-    (nsim, nnu) (see :func:`fused_map_tensors`; zero where not asked for).
+    (nsim, nnu) (see :func:`fused_map_tensors`; zero where not asked for), and None or, per
+    patch, ``(tensor (nsim, npatch, nnu, 3), qu (nsim, npatch, nnu, 2), counts, dtensor (nsim,
+    npatch, 6), above, curvature)``.
     """
-    nsim = maps.shape[0]
-    tensor = np.empty((nsim, nu.size, 3))
-    counts = np.empty((nsim, nu.size), dtype=np.int64)
+    nsim, nnu = maps.shape[0], nu.size
+    tensor = np.empty((nsim, nnu, 3))
+    counts = np.empty((nsim, nnu), dtype=np.int64)
     dtensor = np.empty((nsim, 6))
     moments = np.empty((nsim, 3))
-    above = np.zeros((nsim, nu.size), dtype=np.int64)
-    curvature = np.zeros((nsim, nu.size))
+    above = np.zeros((nsim, nnu), dtype=np.int64)
+    curvature = np.zeros((nsim, nnu))
+    local = None
+    if patches is not None:
+        local = (np.empty((nsim, patches.size, nnu, 3)), np.empty((nsim, patches.size, nnu, 2)),
+                 np.empty((nsim, patches.size, nnu), np.int64), np.empty((nsim, patches.size, 6)),
+                 np.zeros((nsim, patches.size, nnu), np.int64), np.zeros((nsim, patches.size, nnu)))
     for s in range(nsim):
-        args = (maps[s, 0], maps[s, 1], maps[s, 2], runs, ring, azimuth, weights, nu, dnu, domega,
-                tensor[s], counts[s], dtensor[s])
-        if functionals == 0:
-            mean, std, nbad = fused_map_tensors(*args)
-        elif functionals == 1:
-            mean, std, nbad = fused_map_tensors(*args, above[s])
-        else:
-            mean, std, nbad = fused_map_tensors(*args, above[s], maps[s, 3:6], curvature[s])
-        moments[s, 0] = mean
-        moments[s, 1] = std
-        moments[s, 2] = nbad
-    return tensor, counts, dtensor, moments, above, curvature
+        optional = (above[s] if functionals >= 1 else None, maps[s, 3:6] if functionals >= 2 else None,
+                    curvature[s] if functionals >= 2 else None)
+        args = (maps[s, 0], maps[s, 1], maps[s, 2], runs, ring, azimuth, weights, nu, dnu, domega)
+        if patches is None:
+            moments[s] = fused_map_tensors(*args, tensor[s], counts[s], dtensor[s], *optional)
+            continue
+        for g, (patch_of, rotation, members) in enumerate(patches.groups):
+            part = tuple(np.zeros((members.size + 1, *o.shape[2:]), o.dtype) for o in local)  # + the pixels of none
+            outputs = (tensor[s], counts[s], dtensor[s], *optional)
+            if g > 0:  # the global sums of the first group stand
+                outputs = tuple(o if o is None or o is optional[1] else np.empty_like(o) for o in outputs)
+            result = fused_map_tensors(*args, *outputs, (patch_of, rotation, *part))
+            moments[s] = result if g == 0 else moments[s]
+            for o, p in zip(local, part):
+                o[s, members] = p[:members.size]
+    return tensor, counts, dtensor, moments, above, curvature, local
 
 
 def alpha_from_tensor(tensor: np.ndarray) -> np.ndarray:

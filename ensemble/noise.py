@@ -188,8 +188,8 @@ class StripedNoise(WhiteNoise):
 
 
 class SumGenerator(MapGenerator):
-    """Simulation i = signal sim i + noise_scale × noise sim i (CMB k paired with noise k).
-    Both generators must share nside and lmax."""
+    """Simulation i = signal sim i + noise_scale × noise sim i (CMB k paired with noise k),
+    transformed in the signal's precision. Both generators must share nside and lmax."""
 
     def __init__(self, signal: MapGenerator, noise: MapGenerator, noise_scale: float = 1.0):
         if (signal.nside, signal.lmax) != (noise.nside, noise.lmax):
@@ -200,6 +200,7 @@ class SumGenerator(MapGenerator):
         self.signal, self.noise = signal, noise
         self.noise_scale = float(noise_scale)
         self.nside, self.lmax, self.root_seed = signal.nside, signal.lmax, signal.root_seed
+        self.precision = signal.precision
 
     def alm(self, sim: int) -> np.ndarray:
         return self.signal.alm(sim) + self.noise_scale * self.noise.alm(sim)

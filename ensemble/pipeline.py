@@ -19,8 +19,10 @@ after a finished run does nothing.
 from __future__ import annotations
 
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -29,7 +31,7 @@ import xarray as xr
 
 from . import store
 from .compute import Executor, Interrupted, check_memory, ingest_task_bytes, task_bytes
-from .measurement import MeasurementSpec, measure_batch
+from .measurement import MAX_MAPS, MeasurementSpec, measure_batch
 from .conventions import PROVENANCE_KEYS, default_lmax, digest, jsonable
 from .provenance import provenance_attrs
 
@@ -43,10 +45,11 @@ def _resolve(executor: Executor | None) -> Executor:
 
 
 def _run(executor: Executor, fn, chunks, *args, table: store.Table, label: str):
-    """Run ``fn((lo, hi, ids), *args)`` for every chunk; Ctrl-C becomes :class:`Interrupted`."""
+    """Run ``fn((lo, hi, ids), *args, table's Chunks)`` for every chunk; Ctrl-C becomes
+    :class:`Interrupted`."""
     items = [(lo, hi, table.sims[lo:hi]) for lo, hi in chunks]
     try:
-        list(executor.map(fn, items, *args, label=label, weights=[hi - lo for lo, hi, _ in items]))
+        list(executor.map(fn, items, *args, table.chunks(), label=label, weights=[hi - lo for lo, hi, _ in items]))
     except KeyboardInterrupt:  # the running chunks have finished: count what the store holds
         raise Interrupted(int(store.Table(table.path, table.group).complete.sum()), table.sims.size) from None
     return [lo for lo, _ in chunks]
@@ -54,16 +57,16 @@ def _run(executor: Executor, fn, chunks, *args, table: store.Table, label: str):
 
 # --- simulate -----------------------------------------------------------------------------------
 
-def _simulate_chunk(item, ensemble, path: str) -> tuple[int, int]:
+def _simulate_chunk(item, ensemble, chunks: store.Chunks) -> tuple[int, int]:
     from .kernels import count_invalid
 
     lo, hi, ids = item
     maps = ensemble.draw_batch(ids, dtype=np.float32)
     bad = [int(sim) for sim, m in zip(ids, maps) if count_invalid(m.reshape(-1))]
     if bad:
-        raise ValueError(f"map store {path}: the generator drew non-finite maps for sims {bad[:10]} "
+        raise ValueError(f"map store {chunks.path}: the generator drew non-finite maps for sims {bad[:10]} "
                          "(its parameters overflow?); nothing of them was written")
-    store.write_chunk(path, None, xr.Dataset({"maps": (("sim", "field", "cell_ids"), maps)}), lo, hi)
+    chunks.write(xr.Dataset({"maps": (("sim", "field", "cell_ids"), maps)}), lo, hi)
     return lo, hi
 
 
@@ -114,20 +117,20 @@ def simulate(ensemble, path, *, chunk_size: int = 16, executor: Executor | None 
             store.check_attrs(f"map store {path}", store.read_attrs(path), attrs)
             _check_no_gap(path, ensemble.sims)
         observed = _observed_to_write(path, ensemble)
-        template = store.map_template(ensemble.nside, attrs.get("units", ""), attrs.get("fields"))
+        template = partial(store.map_template, ensemble.nside, attrs.get("units", ""), attrs.get("fields"))
         table = store.open_table(path, None, template, ensemble.sims, chunk=chunk_size, attrs=attrs,
                                  label=f"map store {path}")
         if observed is not None:
             store.write_observed_map(path, *observed)
-        return _run(executor, _simulate_chunk, table.pending(), executor.share(ensemble), str(path), table=table,
+        return _run(executor, _simulate_chunk, table.pending(), executor.share(ensemble), table=table,
                     label=f"simulate {path.name}")
 
 
 # --- measure ------------------------------------------------------------------------------------
 
-def _measure_chunk(item, ensemble, spec: MeasurementSpec, results: str, group: str) -> tuple[int, int]:
+def _measure_chunk(item, ensemble, spec: MeasurementSpec, chunks: store.Chunks) -> tuple[int, int]:
     lo, hi, ids = item
-    store.write_chunk(results, f"{group}/sims", measure_batch(ids, ensemble, spec), lo, hi)
+    chunks.write(measure_batch(ids, ensemble, spec), lo, hi)
     return lo, hi
 
 
@@ -147,7 +150,7 @@ def _measure_observed(ensemble, spec: MeasurementSpec, results: Path, group: str
     sha = digest(maps)
     part = results / group / "observed"
     if (part / "zarr.json").exists():
-        held = store.open_dataset(results, f"{group}/observed").attrs
+        held = store.read_attrs(results, f"{group}/observed")
         if held.get("observed_sha256") == sha and store.same_attrs(held, spec.attrs()):
             return False
         if held.get("observed_sha256") != sha:
@@ -163,27 +166,33 @@ def _measure_observed(ensemble, spec: MeasurementSpec, results: Path, group: str
 def measure(ensemble, results, spec: MeasurementSpec, *, group: str = "default", chunk_size: int | None = None,
             executor: Executor | None = None, config: dict | None = None) -> list[int]:
     """Measure every sim of ``ensemble`` not yet complete in ``results``/``group``, and its
-    observed map unless measured already. chunk_size: sims per result chunk (default 16;
-    fixed at creation); other settings need another group (else
-    StoreMismatch). Returns the start positions of the chunks measured by this call."""
+    observed map unless measured already (in this process, while the sims' tasks run).
+    chunk_size: sims per result chunk (default 16; fixed at creation); other settings need
+    another group (else StoreMismatch). Returns the start positions of the chunks measured by
+    this call."""
     executor = _resolve(executor)
     results = Path(results)
     spec.check_fields(ensemble)
     attrs = {**ensemble.attrs(), **spec.attrs()}
     chunk = chunk_size or 16
-    check_memory(executor, task_bytes(ensemble.nside, attrs.get("lmax", default_lmax(ensemble.nside)), chunk),
-                 f"measure {results}")
+    check_memory(executor, task_bytes(ensemble.nside, attrs.get("lmax", default_lmax(ensemble.nside)),
+                                      min(chunk, MAX_MAPS)), f"measure {results}")
     store.check_group_name(group)
     with store.writing(results, kind="result"):
-        table = store.open_table(results, f"{group}/sims", spec.template(ensemble.nside), ensemble.sims, chunk=chunk,
-                                 attrs={**attrs, **provenance_attrs(config)},
+        table = store.open_table(results, f"{group}/sims", partial(spec.template, ensemble.nside), ensemble.sims,
+                                 chunk=chunk, attrs={**attrs, **provenance_attrs(config)},
                                  label=f"result store {results} group {group!r}")
-        changed = _measure_observed(ensemble, spec, results, group, {**attrs, **provenance_attrs(config)})
         pending = table.pending()
-        if changed or pending:  # what was inferred from the group no longer holds
+        if pending:  # what was inferred from the group no longer holds
             store.remove_parts(results, group, DERIVED_PARTS)
-        return _run(executor, _measure_chunk, pending, executor.share(ensemble), executor.share(spec),
-                    str(results), group, table=table, label=f"measure {group}")
+        with ThreadPoolExecutor(1) as beside:  # the observed map while the sims' tasks start (its kernel loads)
+            observed = beside.submit(_measure_observed, ensemble, spec, results, group,
+                                     {**attrs, **provenance_attrs(config)})
+            written = _run(executor, _measure_chunk, pending, executor.share(ensemble), executor.share(spec),
+                           table=table, label=f"measure {group}")
+            if observed.result():
+                store.remove_parts(results, group, DERIVED_PARTS)
+        return written
 
 
 # --- infer and report ---------------------------------------------------------------------------
@@ -274,7 +283,7 @@ def _read(ensemble, sim: int):
 
 
 def _ingest_sim(item, ensembles: dict, targets: dict) -> tuple[int, dict, dict]:
-    """Prepare simulation ``sim`` for every store of ``targets`` (store → (path, position)) and
+    """Prepare simulation ``sim`` for every store of ``targets`` (store → (its Chunks, position)) and
     write it; stores of one kind of simulation (their ensembles' ``kind``, else the store's name;
     e.g. its T, E and B stores) share one read, and a kind whose parts are ingested too is
     summed from them, each file read once. Returns ``(sim, {store: None or the read error},
@@ -305,9 +314,9 @@ def _ingest_sim(item, ensembles: dict, targets: dict) -> tuple[int, dict, dict]:
             continue
         maps = got[0][1] if len(got) == 1 else sum_simulation([m for _, m in got])
         del got
-        path, pos = targets[kind][sim]
+        chunks, pos = targets[kind][sim]
         prepared = ensembles[kind].prepare(maps).astype(np.float32)[None]
-        store.write_chunk(path, None, xr.Dataset({"maps": (("sim", "field", "cell_ids"), prepared)}), pos, pos + 1)
+        chunks.write(xr.Dataset({"maps": (("sim", "field", "cell_ids"), prepared)}), pos, pos + 1)
         status[kind] = None
         del maps
     return sim, status, notes
@@ -378,17 +387,18 @@ def ingest(ensembles: dict, stores: dict, sims=None, *, skip_bad_files: bool = F
 
 def _open_ingested(kind: str, path: Path, ensemble, sims, config: dict | None) -> tuple[StoreReport, dict]:
     """Open (or create) the map store of ``kind`` for the ids of ``sims`` its source offers;
-    its report and the sims still to write, ``{sim: (path, position)}``."""
+    its report and the sims still to write, ``{sim: (the store's Chunks, position)}``."""
     checked = {**ensemble.attrs(), "sim_kind": ensemble.kind or kind}  # before the listing of the simulations
     offered = np.asarray(ensemble.sims, dtype=np.int64)
     wanted = offered if sims is None else store.sim_ids(sims)
     ids, unavailable = wanted[np.isin(wanted, offered)], wanted[~np.isin(wanted, offered)]
-    template = store.map_template(ensemble.nside, checked.get("units", ""), checked.get("fields"))
+    template = partial(store.map_template, ensemble.nside, checked.get("units", ""), checked.get("fields"))
     table = store.open_table(path, None, template, ids, chunk=1,
                              attrs={**checked, "chunk_size": 1, **provenance_attrs(config)},
                              label=f"map store {path}")
     store.set_attrs(path, {**ensemble.source.listing(), "unavailable_sims": unavailable.tolist()})
-    todo = {int(s): (str(path), int(p)) for p, s in enumerate(table.sims) if not table.complete[p]}
+    chunks = table.chunks()
+    todo = {int(s): (chunks, int(p)) for p, s in enumerate(table.sims) if not table.complete[p]}
     return StoreReport(kind, path, unavailable=unavailable.tolist()), todo
 
 

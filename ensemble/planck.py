@@ -182,22 +182,25 @@ def read_component_map(path, *, fwhm_arcmin: float | None = None, intensity: boo
 def sum_simulation(parts: list[StokesMaps]) -> StokesMaps:
     """The sum of the Q, U (and I, if every part has it) of one simulation's parts (e.g. CMB k
     and noise k), each with attrs ``files`` and ``sim``; UNSEEN pixels of any part are UNSEEN in
-    the sum; the parts' notes are concatenated."""
+    the sum; the parts' notes are concatenated. The sums are rows of one new array, U after Q,
+    as the readers return them (the preparation then stacks Q, U without a copy); a single
+    part keeps its arrays."""
     sim = parts[0].attrs["sim"]
     files = [f for m in parts for f in m.attrs["files"]]
     if len({m.nside for m in parts}) > 1:
         raise FitsFormatError(f"simulation {sim}: Nside differs between {files} ({[m.nside for m in parts]})")
     bad = [m.bad for m in parts if m.bad is not None]
-
-    def total(maps):  # one new array, no temporaries
-        out = np.array(maps[0], dtype=np.float64)
-        for m in maps[1:]:
-            out += m
-        return out
-
     attrs = {"files": files, "sim": sim, "notes": [n for m in parts for n in m.attrs.get("notes", [])]}
-    i = total([m.i for m in parts]) if all(m.i is not None for m in parts) else None
-    return StokesMaps(total([m.q for m in parts]), total([m.u for m in parts]), parts[0].nside, i=i,
+    intensity = all(m.i is not None for m in parts)
+    if len(parts) == 1:
+        return StokesMaps(parts[0].q, parts[0].u, parts[0].nside, i=parts[0].i, bad=parts[0].bad, attrs=attrs)
+    stokes = (["i"] if intensity else []) + ["q", "u"]
+    sums = np.empty((len(stokes), parts[0].q.size))
+    for row, name in zip(sums, stokes):  # no temporaries
+        np.copyto(row, getattr(parts[0], name))
+        for m in parts[1:]:
+            row += getattr(m, name)
+    return StokesMaps(sums[-2], sums[-1], parts[0].nside, i=sums[0] if intensity else None,
                       bad=np.logical_or.reduce(bad) if bad else None, attrs=attrs)
 
 

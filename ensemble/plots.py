@@ -177,6 +177,34 @@ def sky_figure(maps: dict, mask: np.ndarray | None = None, ncol: int = 2, unit: 
     return axes.flat[0]
 
 
+def patch_map(values, patch_ids, nside: int) -> np.ndarray:
+    """A RING map ``(12·nside²,)`` of per-patch ``values`` at the coarse pixels ``patch_ids``
+    (UNSEEN elsewhere)."""
+    out = np.full(12 * int(nside) ** 2, UNSEEN)
+    out[np.asarray(patch_ids)] = np.asarray(values, dtype=np.float64)
+    return out
+
+
+def local_figure(result: xr.Dataset, name: str = "alpha_local", nu: float = 0.0):
+    """Mollweide maps of a local statistic of the data (at the threshold nearest ``nu``) and of
+    log10 of its p per patch, the whole-sky p in the title; None for patches around explicit
+    centres (no grid to draw them on)."""
+    if "patch_centres" in result.attrs or f"{name}_patch_p" not in result:
+        return None
+    nside = int(result.attrs["patch_nside"])
+    value = result[name].sel(result="value")
+    where = ""
+    if "nu" in value.dims:
+        value = value.sel(nu=nu, method="nearest")
+        where = f" at ν = {float(value.nu):g}"
+    ids = result.patch.values
+    title = (f"{_label(name)}: whole-sky p = {float(result[f'{name}_global_p']):.3g} "
+             f"(smallest in patch {int(result[f'{name}_global_patch'])})")
+    return sky_figure({f"{_label(name)} of the data{where}": patch_map(value.values, ids, nside),
+                       title: patch_map(np.log10(result[f"{name}_patch_p"].values), ids, nside)},
+                      ncol=1, unit="value / log10 p")
+
+
 def save(ax, path: str | Path) -> Path:
     """Write the figure holding ``ax`` to ``path`` (PNG or PDF)."""
     path = Path(path)

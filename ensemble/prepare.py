@@ -119,7 +119,7 @@ def analyse(i, q, u, field: str, lmax: int, niter: int = 3, nthreads: int = 1) -
         if i.ndim != 1:
             raise ValueError(f"I must be a 1-D map, got shape {i.shape}")
         check_nside(i.size, "I map")
-        check_finite(i[None], "I map", axes={"map": ["I"], "pixel": np.arange(i.size)})
+        check_finite(i[None], "I map", axes={"map": ["I"], "pixel": range(i.size)})
         return sphere.map2alm(i, lmax, niter=niter, nthreads=nthreads)
     q = np.asarray(q)
     u = np.asarray(u)
@@ -127,7 +127,7 @@ def analyse(i, q, u, field: str, lmax: int, niter: int = 3, nthreads: int = 1) -
         raise ValueError(f"Q and U must be 1-D maps of one size, got shapes {q.shape} and {u.shape}")
     check_nside(q.size, "Q/U maps")
     qu = _stacked(q, u)
-    check_finite(qu, "Q/U maps", axes={"map": ["Q", "U"], "pixel": np.arange(q.size)})
+    check_finite(qu, "Q/U maps", axes={"map": ["Q", "U"], "pixel": range(q.size)})  # labels made only on error
     return sphere.map2alm(qu, lmax, spin=2, niter=niter, nthreads=nthreads)[0 if field == "E" else 1]
 
 

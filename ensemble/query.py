@@ -166,9 +166,13 @@ def _select_sim(ds, sim, text: str):
 
 def default_vars(ds: xr.Dataset) -> list[str]:
     """The statistics with a p-value tail held by ``ds`` and, for an inference Dataset, their
-    combined p-values."""
+    combined p-values; of the local statistics only, for an inference Dataset, the whole-sky
+    and per-patch p."""
     names = []
     for stat in statistics.inferred():
+        if "patch" in stat.dims:  # a table per patch and threshold is asked for by name
+            names += [f"{stat.name}_global_p", f"{stat.name}_patch_p"] if "result" in ds.dims else []
+            continue
         names.append(stat.name)
         if stat.combine and "result" in ds.dims:
             names += [f"{stat.name}_fisher_p", f"{stat.name}_calibrated_p"]

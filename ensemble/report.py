@@ -27,10 +27,17 @@ def summary(result: xr.Dataset, spectra: xr.Dataset | None = None, noise: xr.Dat
     every statistic with a p-value tail, its combined p-values (``<name>_fisher_p``,
     ``<name>_calibrated_p``, ``<name>_fisher_statistic``) if combined over thresholds, and for
     a scalar one the data's value, p, the simulations' median and 68% limits (``D``, ``D_p``,
-    ``D_median_sims``, ``D_68_sims``)."""
+    ``D_median_sims``, ``D_68_sims``), and for a local one its whole-sky p and the patch of the
+    smallest p (``alpha_local_global_p``, ``alpha_local_global_patch``, ``…_lonlat``)."""
     out = {"results_store": result.attrs.get("results_store")}
     for stat in (s for s in statistics.inferred() if s.name in result.data_vars):
         name, values = stat.name, result[stat.name]
+        if f"{name}_global_p" in result:
+            patch = result[f"{name}_global_patch"]
+            out[f"{name}_global_p"] = float(result[f"{name}_global_p"])
+            out[f"{name}_global_patch"] = int(patch)
+            out[f"{name}_global_patch_lonlat"] = [float(result.patch_lon.sel(patch=patch)),
+                                                  float(result.patch_lat.sel(patch=patch))]
         for key in ("fisher_p", "calibrated_p", "fisher_statistic"):
             if f"{name}_{key}" in result:
                 out[f"{name}_{key}"] = float(result[f"{name}_{key}"])
@@ -77,8 +84,9 @@ def _summary_text(numbers: dict) -> str:
 def tables(result: xr.Dataset) -> str:
     """Every statistic with a p-value tail of an inference Dataset as aligned text: the data's
     value, the simulations' median and 68% limits and the p-value, per threshold."""
-    names = [s.name for s in statistics.inferred() if s.name in result.data_vars]
-    return query.to_table(result[names]) + "\n"
+    names = [s.name for s in statistics.inferred() if s.name in result.data_vars and "patch" not in s.dims]
+    local = [f"{s.name}_patch_p" for s in statistics.inferred() if f"{s.name}_patch_p" in result]
+    return query.to_table(result[names]) + "\n" + (query.to_table(result[local]) + "\n" if local else "")
 
 
 def _bands(nside: int, lmax: int):
@@ -152,12 +160,18 @@ def _check_mask(footprint, result: xr.Dataset) -> None:
 def _figures(result: xr.Dataset, sims: xr.Dataset, alpha_nu: float) -> dict:
     """``{name: axes}``: per statistic with a p-value tail, ``<name>`` (per threshold against
     the simulations' limits, or a scalar's histogram), ``<name>_correlation`` if combined over
-    thresholds and ``<name>_distribution`` (at ν = ``alpha_nu``) if Beta-fitted."""
+    thresholds and ``<name>_distribution`` (at ν = ``alpha_nu``) if Beta-fitted; per local
+    statistic ``<name>_map`` (its values at ``alpha_nu`` and p per patch on the sky)."""
     from . import plots
 
     figures = {}
     for stat in (s for s in statistics.inferred() if s.name in result.data_vars):
         name = stat.name
+        if "patch" in stat.dims:
+            figure = plots.local_figure(result, name, alpha_nu)
+            if figure is not None:
+                figures[f"{name}_map"] = figure
+            continue
         if "nu" in stat.dims:
             figures[name] = plots.threshold_figure(result, name)
         else:
@@ -289,6 +303,23 @@ def _table(head, rows, keys: bool = False) -> str:
                                         for row in rows) + "</table>"
 
 
+def _headline(numbers: dict) -> list[tuple[str, str]]:
+    """The rows of the headline table present in ``numbers``: :data:`HEADLINE`, then the
+    whole-sky p of every local statistic."""
+    local = [(f"{s.name}_global_p", f"{s.name}: whole-sky p") for s in statistics.inferred() if "patch" in s.dims]
+    return [(key, label) for key, label in (*HEADLINE, *local) if key in numbers]
+
+
+def _patch_table(result: xr.Dataset) -> str:
+    """Every patch's centre and the p of each local statistic."""
+    names = [s.name for s in statistics.inferred() if f"{s.name}_patch_p" in result]
+    if not names:
+        return ""
+    rows = zip(result.patch.values.tolist(), result.patch_lon.values.tolist(), result.patch_lat.values.tolist(),
+               *(result[f"{n}_patch_p"].values.tolist() for n in names))
+    return _table(["patch", "lon", "lat", *(f"{n} p" for n in names)], rows)
+
+
 def _threshold_table(result: xr.Dataset, name: str) -> str:
     """A statistic per threshold: value, the simulations' median and 68% limits, p."""
     values = result[name].transpose("nu", "result")
@@ -304,6 +335,10 @@ CAPTIONS = {
     "D": "D over the simulations, the data's dashed",
     "D_noise": "D over the noise-only simulations, the data's dashed",
     "f_map": "D's f(n) of the data over directions, with the preferred axis",
+    "alpha_local_map": "α of each patch (local frames) and log10 of its p; the whole-sky p in the title",
+    "alpha_transported_map": "α of each patch with the tensors parallel-transported to its centre, and log10 of "
+                             "its p",
+    "D_local_map": "D of each patch and log10 of its p",
     "spectra": "EE bandpowers of the data and the simulations (MASTER), and the residual",
     "mask": "the mask",
 }
@@ -337,9 +372,10 @@ def html_page(title: str, numbers: dict, result: xr.Dataset, figures: list[Path]
     import html
 
     return page(title, {
-        "Headline numbers": _table((), ((label, numbers[key]) for key, label in HEADLINE if key in numbers), keys=True),
+        "Headline numbers": _table((), ((label, numbers[key]) for key, label in _headline(numbers)), keys=True),
         "Per threshold": "".join(_threshold_table(result, s.name) for s in statistics.inferred()
-                                 if s.name in result.data_vars and "nu" in result[s.name].dims),
+                                 if s.name in result.data_vars and result[s.name].dims == ("nu", "result")),
+        "Per patch": _patch_table(result),
         "Figures": _images(figures),
         "Configuration": f"<pre>{html.escape(config_text)}</pre>" if config_text else "",
         "Provenance of the inputs": "".join(f"<h3>{html.escape(label)}</h3>" + _table((), sorted(attrs.items()), True)

@@ -52,8 +52,11 @@ def spec(cfg: MeasureConfig, nside: int):
     """The :class:`~ensemble.measurement.MeasurementSpec` of the measure section at ``nside``."""
     from .measurement import MeasurementSpec
 
+    from .patches import Patches
+
+    patches = None if cfg.patches is None else Patches(**cfg.patches.model_dump())
     return MeasurementSpec(footprint(cfg.mask, nside), thresholds(cfg.thresholds), cfg.directions_nside,
-                           tuple(cfg.statistics) if cfg.statistics else None)
+                           tuple(cfg.statistics) if cfg.statistics else None, patches)
 
 
 def measured_store(cfg: RunConfig) -> Path | None:

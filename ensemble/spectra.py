@@ -125,11 +125,13 @@ def planck2018_lcdm(column: str = "EE", lmax: int | None = None) -> np.ndarray:
 
 
 def lcdm_e_generator(nside: int = 128, fwhm_arcmin: float = 60.0, root_seed: int = 0,
-                     pixwin: bool = False, field: str = "E", second_derivatives: bool = False) -> GaussianSI:
+                     pixwin: bool = False, field: str = "E", second_derivatives: bool = False,
+                     precision: str = "double") -> GaussianSI:
     """SI Gaussian maps (μK) of the Planck 2018 ΛCDM spectrum of ``field`` (T: TT, E: EE, B: BB),
     smoothed by a Gaussian beam (spin 0 for T, spin 2 for E and B, as the preparation smooths
     them) and, if ``pixwin``, by the scalar pixel window of ``nside`` (the map is a scalar field
-    sampled on that grid); lmax 3·nside − 1; ``second_derivatives``: also u_;θθ, u_;φφ, u_;θφ."""
+    sampled on that grid); lmax 3·nside − 1; ``second_derivatives``: also u_;θθ, u_;φφ, u_;θφ;
+    ``precision``: of the transforms (:class:`~ensemble.generators.GaussianSI`)."""
     lmax = 3 * int(nside) - 1
     bl = gaussian_beam(fwhm_arcmin, lmax, spin=beam_spin(field))
     if pixwin:
@@ -138,7 +140,7 @@ def lcdm_e_generator(nside: int = 128, fwhm_arcmin: float = 60.0, root_seed: int
         bl = bl * pixel_window(nside, lmax)
     name = f"planck2018-lcdm-{field * 2} fwhm={fwhm_arcmin:g}' pixwin={bool(pixwin)}"
     return GaussianSI(planck2018_lcdm(field * 2, lmax), nside, root_seed=root_seed, bl=bl, name=name, units="uK",
-                      field=field, second_derivatives=second_derivatives)
+                      field=field, second_derivatives=second_derivatives, precision=precision)
 
 
 def beam_spin(field: str) -> int:
@@ -168,28 +170,32 @@ def _spectrum_and_transfer(nside: int, lmax: int | None, fwhm_arcmin: float, pix
 
 def gaussian_si(*, nside: int, lmax: int | None = None, fwhm_arcmin: float = 0.0, pixwin: bool = False,
                 root_seed: int = 0, spectrum: str = "toy", units: str | None = None, field: str = "E",
-                second_derivatives: bool = False) -> GaussianSI:
+                second_derivatives: bool = False, precision: str = "double") -> GaussianSI:
     """The ``gaussian-si`` generator of the registry: SI maps of the toy spectrum or the Planck
-    2018 spectrum of ``field`` (T, E or B)."""
+    2018 spectrum of ``field`` (T, E or B); ``precision``: ``"double"`` or ``"single"``
+    transforms (:class:`~ensemble.generators.GaussianSI`; in a config, ``params: {precision:
+    single}``)."""
     cl, bl, lmax, default_units = _spectrum_and_transfer(nside, lmax, fwhm_arcmin, pixwin, spectrum, field)
     return GaussianSI(cl, nside, root_seed=root_seed, bl=bl, lmax=lmax, name=spectrum, units=units or default_units,
-                      field=field, second_derivatives=second_derivatives)
+                      field=field, second_derivatives=second_derivatives, precision=precision)
 
 
 def planted(*, nside: int, lmax: int | None = None, fwhm_arcmin: float = 0.0, pixwin: bool = False,
             root_seed: int = 0, spectrum: str = "toy", units: str | None = None,
-            strength: float = 1.0, field: str = "E", second_derivatives: bool = False) -> PlantedAnisotropy:
+            strength: float = 1.0, field: str = "E", second_derivatives: bool = False,
+            precision: str = "double") -> PlantedAnisotropy:
     """The ``planted`` generator of the registry: :func:`gaussian_si` maps with a planted
     anisotropy of ``strength`` (same C_l)."""
     cl, bl, lmax, default_units = _spectrum_and_transfer(nside, lmax, fwhm_arcmin, pixwin, spectrum, field)
     return PlantedAnisotropy(cl, nside, strength, root_seed=root_seed, bl=bl, lmax=lmax, name=spectrum,
-                             units=units or default_units, field=field, second_derivatives=second_derivatives)
+                             units=units or default_units, field=field, second_derivatives=second_derivatives,
+                             precision=precision)
 
 
 def lcdm(*, nside: int, lmax: int | None = None, fwhm_arcmin: float = 60.0, pixwin: bool = False,
          root_seed: int = 0, spectrum: str = "planck2018", units: str | None = None, field: str = "E",
-         second_derivatives: bool = False) -> GaussianSI:
+         second_derivatives: bool = False, precision: str = "double") -> GaussianSI:
     """The ``lcdm`` generator of the registry: :func:`lcdm_e_generator` (lmax 3·nside − 1)."""
     if lmax is not None and lmax != 3 * int(nside) - 1:
         raise ValueError(f"generator 'lcdm': lmax is 3*nside-1 = {3 * int(nside) - 1}, got lmax {lmax}")
-    return lcdm_e_generator(nside, fwhm_arcmin, root_seed, pixwin, field, second_derivatives)
+    return lcdm_e_generator(nside, fwhm_arcmin, root_seed, pixwin, field, second_derivatives, precision)

@@ -2,10 +2,10 @@
 (:func:`nest_to_ring` and :func:`ring_to_nest` convert from and to NESTED).
 
 Conventions: θ is colatitude, φ longitude; alms are healpy-ordered (m-major, ``m ≤ l``),
-complex128, ``lmax == mmax``. Derivatives follow ``healpy.alm2map_der1``:
-``u_;θ = ∂u/∂θ`` and ``u_;φ = (1/sinθ) ∂u/∂φ``; second derivatives are the covariant ones in
-the orthonormal (e_θ, e_φ) frame: ``u_;θθ = ∂θ²u``, ``u_;φφ = ∂φ²u/sin²θ + cotθ ∂θu``,
-``u_;θφ = (∂θ∂φu − cotθ ∂φu)/sinθ``.
+complex128 (complex64 in single-precision transforms), ``lmax == mmax``. Derivatives follow
+``healpy.alm2map_der1``: ``u_;θ = ∂u/∂θ`` and ``u_;φ = (1/sinθ) ∂u/∂φ``; second derivatives
+are the covariant ones in the orthonormal (e_θ, e_φ) frame: ``u_;θθ = ∂θ²u``,
+``u_;φφ = ∂φ²u/sin²θ + cotθ ∂θu``, ``u_;θφ = (∂θ∂φu − cotθ ∂φu)/sinθ``.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ __all__ = [
     "almxfl",
     "synthesis",
     "synthesis_with_derivatives",
+    "PRECISIONS",
     "second_derivatives",
     "map2alm",
     "rotate_alm",
@@ -127,53 +128,100 @@ def _second_derivative_coefficients(lmax: int) -> tuple[np.ndarray, np.ndarray]:
     return -ls * (ls + 1), -np.sqrt(np.maximum((ls - 1) * ls * (ls + 1) * (ls + 2), 0.0))
 
 
+PRECISIONS = {"double": np.complex128, "single": np.complex64}
+"""The alm dtype of each transform precision; its maps are of the matching float (64 or 32)."""
+
+
 def second_derivatives(alm: np.ndarray, nside: int, out: np.ndarray, nthreads: int = 1) -> None:
     """Write ``u_;θθ, u_;φφ, u_;θφ`` (per radian²) of scalar alms ``(nalm,)`` into ``out (3,
     npix)``: one scalar synthesis of the Laplacian and one spin-2 synthesis of ð²u =
-    (u_;θθ − u_;φφ) + 2i u_;θφ, both at the alms' lmax."""
+    (u_;θθ − u_;φφ) + 2i u_;θφ, both at the alms' lmax and in their precision: complex128 with
+    zero B alms, complex64 in ducc0's GRAD_ONLY mode (E alms only; 1.2x faster, but at Nside
+    256 not the same bits as zero B alms)."""
     lmax = alm_lmax(alm.size)
     laplacian, eth2 = _second_derivative_coefficients(lmax)
     geom = ring_info(nside)
-    lap = ducc0.sht.synthesis(alm=(alm * laplacian)[None], lmax=lmax, spin=0, nthreads=nthreads, **geom)[0]
-    qu = ducc0.sht.synthesis(alm=np.stack([alm * eth2, np.zeros_like(alm)]), lmax=lmax, spin=2, nthreads=nthreads,
-                             **geom)
+    lap = ducc0.sht.synthesis(alm=np.multiply(alm, laplacian, dtype=alm.dtype)[None], lmax=lmax, spin=0,
+                              nthreads=nthreads, **geom)[0]
+    e = np.multiply(alm, eth2, dtype=alm.dtype)[None]
+    double = alm.dtype == np.complex128  # zero B alms: the bits of earlier versions, which GRAD_ONLY may not keep
+    qu = ducc0.sht.synthesis(alm=np.concatenate([e, np.zeros_like(e)]) if double else e, lmax=lmax, spin=2,
+                             mode="STANDARD" if double else "GRAD_ONLY", nthreads=nthreads, **geom)
     out[0] = 0.5 * (lap + qu[0])
     out[1] = 0.5 * (lap - qu[0])
     out[2] = 0.5 * qu[1]
 
 
+def _recurrence_derivatives(alm: np.ndarray, nside: int, out: np.ndarray, scratch: np.ndarray | None,
+                            padded: np.ndarray, nthreads: int) -> None:
+    """u, ∂θu, (1/sinθ)∂φu of complex128 alms ``(nalm,)`` into ``out (3, npix)``: one ducc0 call
+    synthesises three scalar fields at lmax + 1, u, sinθ ∂θu (alms from the recurrence) and ∂φu
+    (alms i·m·a_lm), into ``out`` if float64 else into ``scratch (3, npix)`` float64; the last
+    two are divided by sinθ on the way into ``out``. ``padded (3, 1, alm_size(lmax + 1))``
+    complex128: scratch, zero where no alm of lmax is written."""
+    lmax = alm_lmax(alm.size)
+    from_lower, from_upper, positions, im = _derivative_coefficients(lmax)
+    u, d_theta, d_phi = padded[:, 0]
+    u[positions] = alm
+    d_theta[0] = 0.0
+    np.multiply(from_lower[1:], u[:-1], out=d_theta[1:])
+    d_theta[:-1] += from_upper[:-1] * u[1:]
+    np.multiply(im, u, out=d_phi)
+    maps = out if scratch is None else scratch
+    ducc0.sht.synthesis(alm=padded, lmax=lmax + 1, spin=0, nthreads=nthreads, map=maps[:, None], **ring_info(nside))
+    if scratch is not None:
+        out[0] = scratch[0]
+    np.multiply(maps[1:], _inverse_sin_theta(nside), out=out[1:])
+
+
+def _gradient_derivatives(alm: np.ndarray, nside: int, out: np.ndarray, scratch: np.ndarray | None,
+                          nthreads: int) -> None:
+    """u, ∂θu, (1/sinθ)∂φu of alms ``(nalm,)`` into ``out (3, npix)``: a scalar synthesis and
+    ducc0's ``synthesis_deriv1`` (a spin-1 gradient synthesis) at lmax, into ``out`` if of the
+    alms' precision, else into ``scratch (3, npix)`` of it and cast."""
+    lmax = alm_lmax(alm.size)
+    geom = ring_info(nside)
+    maps = out if scratch is None else scratch
+    ducc0.sht.synthesis(alm=alm[None], lmax=lmax, spin=0, nthreads=nthreads, map=maps[:1], **geom)
+    ducc0.sht.synthesis_deriv1(alm=alm[None], lmax=lmax, nthreads=nthreads, map=maps[1:], **geom)
+    if scratch is not None:
+        out[...] = scratch
+
+
 def synthesis_with_derivatives(
-    alm: np.ndarray, nside: int, nthreads: int = 1, dtype=np.float64, second: bool = False
+    alm: np.ndarray, nside: int, nthreads: int = 1, dtype=np.float64, second: bool = False,
+    precision: str = "double",
 ) -> np.ndarray:
     """Field and first (and, if ``second``, second) derivatives from scalar alms.
 
     alm: ``(nalm,)`` or ``(nsim, nalm)``; returns ``(nf, npix)`` or ``(nsim, nf, npix)`` holding
     ``u, ∂u/∂θ, (1/sinθ) ∂u/∂φ`` (per radian; nf = 3) and, if ``second``, ``u_;θθ, u_;φφ,
-    u_;θφ`` (nf = 6, :func:`second_derivatives`) in ``dtype``. One ducc0 call synthesises three
-    scalar fields at lmax + 1, u, sinθ ∂θu (alms from the recurrence) and ∂φu (alms i·m·a_lm),
-    then divides the last two by sinθ: 1.2x faster than a scalar plus a spin-1 transform.
+    u_;θφ`` (nf = 6, :func:`second_derivatives`) in ``dtype``, written map by map (in place when
+    ``dtype`` is the precision's float). precision (:data:`PRECISIONS`): ``"double"``:
+    complex128 alms, three scalar transforms at lmax + 1 (:func:`_recurrence_derivatives`; the
+    bits of earlier versions); ``"single"``: complex64 alms and float32 transforms, a scalar
+    plus a spin-1 gradient transform at lmax (:func:`_gradient_derivatives`). Measured at Nside
+    128, lmax 383, one thread, medians of one run (``benchmarks/bench_precision.py``): double
+    19 ms per map, as fast as a scalar plus ``synthesis_deriv1`` at lmax in double (20 ms; the
+    bare ducc0 calls 16.7 against 19.2 ms), which would also change the bits (by 6e-13
+    relative); single 16.5 ms (1.16x), 1.29x with second derivatives.
     """
-    alm, single = _as_batch(np.asarray(alm, dtype=np.complex128))
-    lmax = alm_lmax(alm.shape[-1])
-    from_lower, from_upper, positions, im = _derivative_coefficients(lmax)
-    geom = ring_info(nside)
-    inv_sin = _inverse_sin_theta(nside)
-    out = np.empty((alm.shape[0], 6 if second else 3, nside_to_npix(nside)), dtype=dtype)
-    padded = np.zeros((3, 1, alm_size(lmax + 1)), dtype=np.complex128)
-    maps = np.empty((3, 1, out.shape[-1]))
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision {precision!r}: expected one of {list(PRECISIONS)}")
+    alm, unbatched = _as_batch(np.asarray(alm, dtype=PRECISIONS[precision]))
+    npix = nside_to_npix(nside)
+    out = np.empty((alm.shape[0], 6 if second else 3, npix), dtype=dtype)
+    real = np.finfo(alm.dtype).dtype
+    scratch = None if out.dtype == real else np.empty((3, npix), dtype=real)
+    padded = np.zeros((3, 1, alm_size(alm_lmax(alm.shape[-1]) + 1)), alm.dtype) if precision == "double" else None
     for i, a in enumerate(alm):
-        u, d_theta, d_phi = padded[:, 0]
-        u[positions] = a
-        d_theta[0] = 0.0
-        d_theta[1:] = from_lower[1:] * u[:-1]
-        d_theta[:-1] += from_upper[:-1] * u[1:]
-        np.multiply(im, u, out=d_phi)
-        ducc0.sht.synthesis(alm=padded, lmax=lmax + 1, spin=0, nthreads=nthreads, map=maps, **geom)
-        out[i, 0] = maps[0, 0]
-        np.multiply(maps[1:, 0], inv_sin, out=out[i, 1:3])
+        if padded is not None:
+            _recurrence_derivatives(a, nside, out[i, :3], scratch, padded, nthreads)
+        else:
+            _gradient_derivatives(a, nside, out[i, :3], scratch, nthreads)
         if second:
             second_derivatives(a, nside, out[i, 3:], nthreads=nthreads)
-    return out[0] if single else out
+    return out[0] if unbatched else out
 
 
 def map2alm(maps: np.ndarray, lmax: int, spin: int = 0, niter: int = 3, nthreads: int = 1) -> np.ndarray:

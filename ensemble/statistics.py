@@ -35,7 +35,8 @@ from .provenance import provenance_attrs
 from .validation import check_finite
 
 KERNEL_INPUTS = ("w1", "counts", "dtensor", "moments", "nu", "dnu", "pixel_area", "area", "directions", "above",
-                 "curvature")
+                 "curvature", "patches", "local_w1", "local_qu", "local_counts", "local_dtensor", "local_above",
+                 "local_curvature")
 """What a derivation reads besides the statistics before it, per block of ``nsim`` maps:
 ``w1 (nsim, nnu, 3)`` the W1 components [a, b, c] of :mod:`ensemble.kernels`, ``counts
 (nsim, nnu)`` unmasked pixels per threshold bin, ``dtensor (nsim, 6)`` the D tensor,
@@ -44,9 +45,13 @@ KERNEL_INPUTS = ("w1", "counts", "dtensor", "moments", "nu", "dnu", "pixel_area"
 optional inputs, present when a measured statistic requires them: ``directions (ndir, 3)``
 unit vectors (when measured with directions), ``above (nsim, nnu)`` the unmasked pixels with
 rescaled value ≥ ν and ``curvature (nsim, nnu)`` ΔΩ/Δν Σ_bin κ|∇u| (sr, the V2 sums of
-:func:`ensemble.kernels.fused_map_tensors`)."""
+:func:`ensemble.kernels.fused_map_tensors`); ``patches`` (a :class:`~ensemble.patches.Layout`,
+when measured with patches) and then the same sums per patch: ``local_w1 (nsim, npatch, nnu,
+3)``, ``local_qu (nsim, npatch, nnu, 2)`` the traceless part of W1 in the frame transported
+to the patch centre, ``local_counts``, ``local_dtensor (nsim, npatch, 6)``, ``local_above``
+and ``local_curvature`` (with ``above`` and ``curvature``)."""
 
-OPTIONAL_INPUTS = ("directions", "above", "curvature")
+OPTIONAL_INPUTS = ("directions", "above", "curvature", "patches")
 """The inputs a statistic may require (:attr:`Statistic.requires`)."""
 
 KERNEL_OUTPUTS = {"above": 1, "curvature": 2}
@@ -54,7 +59,8 @@ KERNEL_OUTPUTS = {"above": 1, "curvature": 2}
 :func:`ensemble.kernels.fused_batch_tensors` that computes them."""
 
 SIZES = {"component": 3, "i": 3, "j": 3, "xyz": 3}
-"""Sizes of the fixed dims (``nu`` and ``direction`` follow the thresholds and directions)."""
+"""Sizes of the fixed dims (``nu``, ``direction`` and ``patch`` follow the thresholds,
+directions and patches)."""
 
 SINGULAR = 1e-12
 """A tensor whose smallest to largest eigenvalue ratio is at most this is not positive definite."""
@@ -77,8 +83,10 @@ class Statistic:
     Beta distribution per threshold (values in (0, 1]; one entry at most); requires: optional
     inputs it needs (:data:`OPTIONAL_INPUTS`): the kernel computes ``above`` and ``curvature``
     when a measured statistic requires them, ``directions`` is given by the measurement (without
-    it the statistic is not measured); sizes: sizes of dims of its own; default: measured
-    unless a measurement selects the statistics (:func:`select`).
+    it the statistic is not measured), and so is ``patches``; sizes: sizes of dims of its own;
+    default: measured unless a measurement selects the statistics (:func:`select`). A
+    statistic with the dim ``patch`` is local: inferred per patch and over the whole sky
+    (:func:`ensemble.inference.local_inference`).
     """
 
     name: str
@@ -105,7 +113,7 @@ class Statistic:
             raise ValueError(f"statistic {self.name!r}: fields {self.fields}, expected some of {ALL_FIELDS}")
         if not set(self.requires) <= set(OPTIONAL_INPUTS):
             raise ValueError(f"statistic {self.name!r}: requires {self.requires}, expected some of {OPTIONAL_INPUTS}")
-        unsized = [d for d in self.dims if d not in (*SIZES, "nu", "direction", *self.sizes)]
+        unsized = [d for d in self.dims if d not in (*SIZES, "nu", "direction", "patch", *self.sizes)]
         if unsized:
             raise ValueError(f"statistic {self.name!r}: dims {unsized} need their sizes")
         if (self.combine or self.beta) and "nu" not in self.dims:
@@ -134,14 +142,18 @@ def inferred() -> list[Statistic]:
     return [s for s in STATISTICS.values() if s.tail is not None]
 
 
-def select(names=None) -> tuple[str, ...]:
+def select(names=None, patches: bool = False) -> tuple[str, ...]:
     """The names of a selection of statistics in table order: ``names`` (any order), or by
-    default every entry marked ``default``; ValueError naming an unknown one."""
+    default every entry marked ``default`` (the local ones, which require patches, only if
+    ``patches``); ValueError naming an unknown one, or a local one without ``patches``."""
     if names is None:
-        return tuple(s.name for s in STATISTICS.values() if s.default)
+        return tuple(s.name for s in STATISTICS.values() if s.default and (patches or "patches" not in s.requires))
     unknown = [n for n in names if n not in STATISTICS]
     if unknown:
         raise ValueError(f"unknown statistics {unknown}; the table holds {list(STATISTICS)}")
+    local = [n for n in names if "patches" in STATISTICS[n].requires]
+    if local and not patches:
+        raise ValueError(f"the local statistics {local} need patches (measure.patches in the config)")
     return tuple(n for n in STATISTICS if n in set(names))
 
 
@@ -204,6 +216,46 @@ def _v2(v):
     return v["curvature"] / (2.0 * np.pi * v["area"])
 
 
+def _patch_area(v):
+    """Unmasked solid angle of every patch ``(npatch, 1)`` (sr)."""
+    return (v["patches"].pixels * v["pixel_area"])[:, None]
+
+
+def _alpha_local(v):
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return kernels.alpha_from_tensor(v["local_w1"])
+
+
+def _alpha_transported(v):
+    trace = v["local_w1"][..., 0] + v["local_w1"][..., 1]
+    root = np.hypot(v["local_qu"][..., 0], v["local_qu"][..., 1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (trace - root) / (trace + root)
+
+
+def _tensor_local(v):
+    return v["local_w1"]
+
+
+def _d_local(v):
+    frames = v["patches"].tangent_frames
+    tangent = np.einsum("pia,...pij,pjb->...pab", frames, kernels.d_matrix(v["local_dtensor"]), frames)
+    evals = np.linalg.eigvalsh(tangent)
+    return evals[..., 1] / evals[..., 0]
+
+
+def _v0_local(v):
+    return v["local_above"] * v["pixel_area"] / _patch_area(v)
+
+
+def _v1_local(v):
+    return (v["local_w1"][..., 0] + v["local_w1"][..., 1]) * 4.0 * np.pi / _patch_area(v)
+
+
+def _v2_local(v):
+    return v["local_curvature"] / (2.0 * np.pi * _patch_area(v))
+
+
 for _stat in (
     Statistic("alpha", ("nu",), _alpha, tail="lower", combine=True, beta=True, label=r"$\alpha$",
               long_name="alpha = Lambda1/Lambda2 of the contour Minkowski tensor W1"),
@@ -226,6 +278,23 @@ for _stat in (
     Statistic("V2", ("nu",), _v2, tail="lower", combine=True, fields=ALL_FIELDS, requires=("curvature",),
               default=False, label=r"$V_2$",
               long_name="V2: integrated geodesic curvature of the contours per unit area / 2 pi in the bin"),
+    Statistic("alpha_local", ("patch", "nu"), _alpha_local, tail="lower", requires=("patches",),
+              label=r"$\alpha$ (patch)", long_name="alpha of each patch's W1, summed in the local (e_theta, e_phi) frames"),
+    Statistic("alpha_transported", ("patch", "nu"), _alpha_transported, tail="lower", requires=("patches",),
+              label=r"$\alpha_\parallel$ (patch)",
+              long_name="alpha of each patch's W1, every pixel's tensor parallel-transported to the patch centre"),
+    Statistic("tensor_local", ("patch", "nu", "component"), _tensor_local, requires=("patches",),
+              default=False, label="W1 (patch)", long_name="W1 components [a, b, c] of each patch (local frames)",
+              attrs={"units": "sr^(1/2)"}),
+    Statistic("D_local", ("patch",), _d_local, tail="upper", requires=("patches",), label=r"$\mathcal{D}$ (patch)",
+              long_name="D of each patch: ratio of the eigenvalues of its M projected on the tangent plane at its centre"),
+    Statistic("V0_local", ("patch", "nu"), _v0_local, tail="lower", fields=("u",), requires=("patches", "above"),
+              default=False, label=r"$V_0$ (patch)", long_name="V0 of each patch (area fraction of the patch)"),
+    Statistic("V1_local", ("patch", "nu"), _v1_local, tail="lower", requires=("patches",), default=False,
+              label=r"$V_1$ (patch)", long_name="V1 of each patch (per unit area of the patch)"),
+    Statistic("V2_local", ("patch", "nu"), _v2_local, tail="lower", fields=ALL_FIELDS,
+              requires=("patches", "curvature"), default=False, label=r"$V_2$ (patch)",
+              long_name="V2 of each patch (per unit area of the patch)"),
 ):
     register(_stat)
 
@@ -278,7 +347,7 @@ def as_maps(maps, names=None) -> xr.DataArray:
     ``field`` coordinate in any order, else by position (3 fields: :data:`FIELDS`, 6:
     :data:`~ensemble.conventions.ALL_FIELDS`), and ``sim`` ids (positions where the input has
     no ``sim`` coordinate)."""
-    names = select(names)
+    names = select(names, patches=True)
     fields = fields_needed(names)
     expected = f"(sim, field={len(fields)}, {PIXEL_DIM}) or (field={len(fields)}, {PIXEL_DIM})"
     if not isinstance(maps, xr.DataArray):
@@ -387,18 +456,23 @@ def _measure_block(block, sims, *, footprint: Footprint, thresholds: Thresholds,
                    what: str | None, single: bool) -> tuple:
     """The kernel over a block ``(nsim, nf, npix)`` with the optional ``sums``
     (:data:`KERNEL_OUTPUTS`), checked; every statistic of ``stats`` derived, those named in
-    ``measured`` returned."""
+    ``measured`` returned (the one array if only one)."""
     level = max((KERNEL_OUTPUTS[k] for k in sums), default=0)
     outputs = kernels.fused_batch_tensors(np.ascontiguousarray(block), *kernel_arguments(footprint, thresholds),
-                                          level)
+                                          level, context.get("patches"))
     _check(block, sims, single, what, outputs, footprint, thresholds)
-    tensor, counts, dtensor, moments, above, curvature = outputs
+    tensor, counts, dtensor, moments, above, curvature, local = outputs
     optional = {"above": above, "curvature": curvature}
     values = {"w1": tensor, "counts": counts, "dtensor": dtensor, "moments": moments[:, :2], **context,
               **{k: optional[k] for k in sums}}
+    if local is not None:
+        ltensor, lqu, lcounts, ldtensor, labove, lcurvature = local
+        values.update(local_w1=ltensor, local_qu=lqu, local_counts=lcounts, local_dtensor=ldtensor,
+                      **{f"local_{k}": {"above": labove, "curvature": lcurvature}[k] for k in sums})
     for stat in stats:
         values[stat.name] = np.asarray(stat.derive(values), dtype=stat.dtype)
-    return tuple(values[name] for name in measured)
+    out = tuple(values[name] for name in measured)
+    return out if len(out) > 1 else out[0]  # one output is one array for apply_ufunc
 
 
 def measure(
@@ -409,6 +483,7 @@ def measure(
     directions_nside: int | None = 8,
     what: str | None = None,
     statistics=None,
+    patches=None,
 ) -> xr.Dataset:
     """The statistics ``statistics`` of :data:`STATISTICS` (names; default :func:`select`) of
     every map.
@@ -416,14 +491,16 @@ def measure(
     maps: see module docstring; footprint: the mask (same Nside); thresholds: ν bins;
     directions_nside: HEALPix grid for f(n) (None: no ``f``); what: how errors name the maps
     (default: "the observed map" for one map; "sim <id>" for the maps of a batch, prefixed by
-    ``what`` if given). Returns a Dataset with, by default, ``alpha(sim, nu)``, ``tensor(sim,
-    nu, component)``, ``trace(sim, nu)``, ``bin_pixels``, ``D(sim)``, ``M(sim, i, j)``,
-    ``axis(sim, xyz)``, ``f(sim, direction)``, ``field_mean``, ``field_std`` and any registered
-    default statistic (``V0``, ``V1``, ``V2`` when selected); without a ``sim`` dim if the input
-    had none.
+    ``what`` if given); patches: a :class:`~ensemble.patches.Patches` scheme for the local
+    statistics (None: none measured). Returns a Dataset with, by default, ``alpha(sim, nu)``,
+    ``tensor(sim, nu, component)``, ``trace(sim, nu)``, ``bin_pixels``, ``D(sim)``, ``M(sim, i,
+    j)``, ``axis(sim, xyz)``, ``f(sim, direction)``, ``field_mean``, ``field_std``, with patches
+    ``alpha_local(sim, patch, nu)``, ``alpha_transported(sim, patch, nu)``, ``D_local(sim,
+    patch)``, and any registered default statistic (``V0``, ``V1``, ``V2``, ``V0_local``, …
+    when selected); without a ``sim`` dim if the input had none.
     """
     single = np.ndim(maps) == 2
-    names = select(statistics)
+    names = select(statistics, patches is not None)
     maps = as_maps(maps, names)
     if maps.sizes[PIXEL_DIM] != footprint.mask.size:
         raise ValueError(
@@ -440,6 +517,10 @@ def measure(
         grid = direction_grid(directions_nside)
         context["directions"] = grid.vector.values
         sizes["direction"] = grid.sizes["direction"]
+    if patches is not None:
+        layout = context["patches"] = patches.layout(footprint)
+        sizes["patch"] = layout.size
+        coords["patch"] = ("patch", layout.ids, {"long_name": "patch (coarse pixel or centre index)"})
     sums = tuple(k for k in KERNEL_OUTPUTS if any(k in STATISTICS[n].requires for n in names))
     derived = tuple(s for s in STATISTICS.values() if set(s.requires) <= {*context, *sums})
     stats = tuple(s for s in derived if s.name in names)
@@ -461,9 +542,13 @@ def measure(
     ds = ds.assign_coords({k: v for k, v in coords.items() if k in ds.dims})
     if "direction" in ds.dims:
         ds = ds.assign_coords({k: grid[k] for k in ("direction", "lon", "lat")})
+    if "patch" in ds.dims:
+        ds = ds.assign_coords(patch_lon=("patch", layout.lon), patch_lat=("patch", layout.lat),
+                              patch_pixels=("patch", layout.pixels), patch_fraction=("patch", layout.fraction))
     ds.attrs = {
         **maps.attrs,
         **footprint.attrs(),
+        **(patches.attrs() if patches is not None else {}),
         "nside": footprint.nside,
         "dnu": thresholds.dnu,
         "n_thresholds": len(thresholds.nu),

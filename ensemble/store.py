@@ -11,16 +11,16 @@ writes through the same five rules:
    for a whole run; a second writer, on this machine or another one sharing the file system,
    fails at once with :class:`StoreLocked` naming the holder. A lock left by a killed process
    on the same host is stale and taken over.
-2. **Atomic creation.** A table's template (every variable, the ids, ``complete`` False) is
-   written by xarray (``to_zarr(compute=False)``) into a folder beside the store, then renamed
-   into place; so are the observed and inference Datasets. A kill leaves either nothing or
-   the whole group.
-3. **Growing.** New ids are appended by ``to_zarr(append_dim="sim", compute=False)``.
+2. **Atomic creation.** A table's template (every variable and coordinate, no sims) is
+   written by xarray into a folder beside the store, then renamed into place; so are the
+   observed and inference Datasets. A kill leaves either nothing or the whole group, to which
+   the run's ids are then appended (rule 3).
+3. **Growing.** New ids are appended by growing every ``sim`` array (zarr ``resize``).
    Reopening trims every ``sim`` array after the last complete sim, which repairs a kill in
    between (arrays of other lengths, ids never written).
-4. **Chunks by position.** A task writes whole chunks (``to_zarr(region=...)``), then marks
-   them complete; a rerun rewrites every chunk not marked complete, and no two tasks write
-   one chunk.
+4. **Chunks by position.** A task writes whole chunks (zarr, by position), then marks them
+   complete; a rerun rewrites every chunk not marked complete, and no two tasks write one
+   chunk.
 5. **Provenance checked.** The attrs recorded at creation are compared on every reopening
    (:class:`StoreMismatch`), except :data:`~ensemble.conventions.PROVENANCE_KEYS`.
 """
@@ -30,16 +30,19 @@ from __future__ import annotations
 import os
 import shutil
 import socket
+import uuid
 from contextlib import contextmanager
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
+from functools import lru_cache
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 import xarray as xr
 import zarr
 
-from .conventions import GROUP_NAME, PROVENANCE_KEYS, digest, jsonable
+from .conventions import ADDED_ATTRS, GROUP_NAME, PROVENANCE_KEYS, digest, jsonable
 
 
 class StoreMismatch(ValueError):
@@ -142,12 +145,13 @@ def _remove_temporaries(path: Path) -> None:
 
 def _differences(stored: dict, expect: dict) -> list[tuple[str, object, object]]:
     """``(key, stored, expected)`` for every key of ``expect`` but the provenance keys whose
-    stored value differs."""
+    stored value (for a key a store may predate, :data:`~ensemble.conventions.ADDED_ATTRS`)
+    differs."""
     out = []
     for key, want in jsonable(expect).items():
         if key in PROVENANCE_KEYS:
             continue
-        have = stored.get(key, "<missing>")
+        have = stored.get(key, ADDED_ATTRS.get(key, "<missing>"))
         same = (have == want) if not isinstance(want, float) else (
             isinstance(have, (int, float)) and float(have) == want)
         if not same:
@@ -219,12 +223,17 @@ def _require_groups(path: Path, group: str) -> None:
 
 # --- tables -------------------------------------------------------------------------------------
 
+IDS_CHUNK = 1 << 16
+"""Ids per chunk of a table's ``sim`` array: written by the run's writer alone, so in few files."""
+
+
 def _encoding(template: xr.Dataset, chunk: int) -> dict:
-    """Chunks of ``chunk`` sims for every sim variable; no compression of maps (float32 noise)."""
+    """Chunks of ``chunk`` sims for every sim variable but the ids; no compression of maps
+    (float32 noise)."""
     enc = {}
     for name, var in template.variables.items():
         if var.dims and var.dims[0] == "sim":
-            enc[name] = {"chunks": (chunk, *var.shape[1:])}
+            enc[name] = {"chunks": (IDS_CHUNK if name == "sim" else chunk, *var.shape[1:])}
             if var.dtype == np.float32 and var.ndim == 3:
                 enc[name]["compressors"] = None
     return enc
@@ -259,37 +268,94 @@ class Table:
     def pending(self) -> list[tuple[int, int]]:
         return pending_chunks(self.complete, self.chunk)
 
-
-def write_chunk(path, group: str | None, ds: xr.Dataset, lo: int, hi: int) -> None:
-    """Write the ``sim`` variables of ``ds`` at positions ``lo:hi`` of a table, then mark them
-    complete (what a task does; the run's writer holds the lock)."""
-    keep = [n for n, v in ds.data_vars.items() if v.dims and v.dims[0] == "sim"]
-    data = ds[keep].drop_vars([c for c in ds.coords]).transpose("sim", ...)
-    region = {"sim": slice(lo, hi)}
-    data.to_zarr(path, group=group, region=region, consolidated=False, zarr_format=3)
-    flags = xr.Dataset({"complete": ("sim", np.ones(hi - lo, bool))})
-    flags.to_zarr(path, group=group, region=region, consolidated=False, zarr_format=3)
+    def chunks(self) -> Chunks:
+        """How the tasks of a run write this table's chunks."""
+        return Chunks(str(self.path), self.group or "")
 
 
-def open_table(path, group: str | None, template, sims, *, chunk: int, attrs: dict, label: str) -> Table:
+@dataclass(frozen=True)
+class Chunks:
+    """What the tasks of one run get to write whole chunks of a table (picklable). zarr writes
+    a chunk's arrays concurrently, each in the order of dims it is stored in, then its
+    complete flags; each process opens the table's arrays once per run, since their metadata
+    does not change while the run's writer holds the lock (xarray's region writes open, check
+    and encode the whole group for every chunk: 3x the time)."""
+
+    path: str
+    group: str
+    run: str = field(default_factory=lambda: uuid.uuid4().hex)
+
+    def write(self, ds: xr.Dataset, lo: int, hi: int) -> None:
+        """Write the ``sim`` variables of ``ds`` at positions ``lo:hi``, then mark them complete."""
+        from zarr.core.sync import sync
+
+        data = {name: var.variable for name, var in ds.data_vars.items() if "sim" in var.dims}
+        sync(_write_region(_arrays(self), data, lo, hi))
+
+
+@lru_cache(maxsize=8)
+def _arrays(chunks: Chunks) -> dict:
+    """The zarr arrays of the table of ``chunks`` (``AsyncArray`` by name), opened once per run."""
+    from zarr.api.asynchronous import open_group
+    from zarr.core.sync import sync
+
+    async def opened() -> dict:
+        node = await open_group(store=chunks.path, mode="r+", path=chunks.group, zarr_format=3)
+        return {name: arr async for name, arr in node.arrays()}
+
+    return sync(opened())
+
+
+async def _write_region(arrays: dict, data: dict[str, xr.Variable], lo: int, hi: int) -> None:
+    """:meth:`Chunks.write` on zarr's event loop; every write has ended when it raises."""
+    import asyncio
+
+    async def put(name: str, var: xr.Variable) -> None:
+        arr = arrays[name]
+        await arr.setitem(slice(lo, hi), var.transpose(*arr.metadata.dimension_names).values)
+
+    done = await asyncio.gather(*(put(name, var) for name, var in data.items()), return_exceptions=True)
+    for error in done:
+        if isinstance(error, BaseException):
+            raise error
+    await arrays["complete"].setitem(slice(lo, hi), np.ones(hi - lo, bool))
+
+
+def _extend(node: zarr.Group, ids: np.ndarray) -> None:
+    """Append ``ids`` to the table ``node``: every ``sim`` array grown and the ids written (no
+    data). The new ``complete`` flags read False: the chunks past the old end hold none (zarr's
+    fill value), the rest of the last old chunk is written. A kill in between leaves arrays of
+    other lengths or ids not written, which :func:`_trim` repairs."""
+    n = node["sim"].shape[0]
+    for arr in _sim_arrays(node):
+        arr.resize((n + ids.size, *arr.shape[1:]))
+    node["sim"][n:] = ids
+    flags = node["complete"]
+    chunk = flags.chunks[0]
+    flags[n:min(-(-n // chunk) * chunk, n + ids.size)] = False
+
+
+def open_table(path, group: str | None, template: Callable[[], xr.Dataset], sims, *, chunk: int, attrs: dict,
+               label: str) -> Table:
     """Create or reopen the table of ``sims`` in the store ``path`` (group ``group``) for a
     writer holding the lock (:func:`writing`).
 
-    template: ``template(ids) -> xr.Dataset`` with dim ``sim`` = ids (lazy: only its structure
-    is written) holding every variable of the table but ``complete``; attrs: what the table
-    holds, recorded on creation and checked on reopening; chunk: sims per chunk (an existing
-    table keeps its own). Ids of ``sims`` not yet held are appended in their order.
+    template: called when the table is created, a Dataset of no sims (dim ``sim`` of length
+    0) holding every variable of the table but ``complete``, whose structure and coordinates
+    xarray writes (the table is created empty); attrs: what the table holds, recorded on
+    creation and checked on reopening; chunk: sims per chunk (an existing table keeps its
+    own). Ids of ``sims`` not yet held are appended in their order (zarr grows the ``sim``
+    arrays).
     """
     path = Path(path)
     ids = sim_ids(sims)
     node = path / group if group else path
     attrs = jsonable(attrs)
     if not (node / "zarr.json").exists():
-        ds = template(ids)
-        ds = ds.assign(complete=("sim", np.zeros(ids.size, bool), {"long_name": "this sim is written"}))
+        ds = template().assign(complete=("sim", np.zeros(0, bool), {"long_name": "this sim is written"}))
         ds = _text_coords(ds).assign_attrs(attrs)
         tmp = _temporary(path, group or "root")
-        ds.to_zarr(tmp, mode="w", compute=False, consolidated=False, zarr_format=3, encoding=_encoding(ds, chunk))
+        ds.to_zarr(tmp, mode="w", consolidated=False, zarr_format=3, encoding=_encoding(ds, chunk))
         if group:
             _require_groups(path, str(Path(group).parent))
         os.rename(tmp, node)
@@ -302,12 +368,9 @@ def open_table(path, group: str | None, template, sims, *, chunk: int, attrs: di
             raise
         shutil.rmtree(node)  # nothing measured with the other settings yet: replaced
         return open_table(path, group, template, sims, chunk=chunk, attrs=attrs, label=label)
-    held = group_node["sim"][:]
-    new = ids[~np.isin(ids, held)]
-    if new.size:  # xarray rewrites the group's attrs from the Dataset's: keep them
-        ds = template(new).drop_vars(lambda d: [n for n, v in d.variables.items() if "sim" not in v.dims])
-        ds = ds.assign(complete=("sim", np.zeros(new.size, bool))).assign_attrs(dict(group_node.attrs))
-        ds.to_zarr(path, group=group, mode="a", append_dim="sim", compute=False, consolidated=False, zarr_format=3)
+    new = ids[~np.isin(ids, group_node["sim"][:])]
+    if new.size:
+        _extend(group_node, new)
     return Table(path, group)
 
 
@@ -318,43 +381,40 @@ def open_dataset(path, group: str | None = None) -> xr.Dataset:
 
 # --- map stores ---------------------------------------------------------------------------------
 
-def map_template(nside: int, units: str, fields=None):
-    """``template(ids)`` of a map store: ``maps (sim, field, cell_ids)`` float32 of ``fields``
-    (default :data:`~ensemble.conventions.FIELDS`: [u, ∂θu, ∂φu/sinθ]; or
-    :data:`~ensemble.conventions.ALL_FIELDS`, with the second derivatives) (lazy), the fields
-    and the RING pixel ids with their xdggs attributes."""
-    import dask.array as da
-
+def map_template(nside: int, units: str, fields=None) -> xr.Dataset:
+    """The template of a map store (:func:`open_table`): ``maps (sim, field, cell_ids)``
+    float32 of ``fields`` (default :data:`~ensemble.conventions.FIELDS`: [u, ∂θu, ∂φu/sinθ];
+    or :data:`~ensemble.conventions.ALL_FIELDS`, with the second derivatives) for no sims, the
+    fields and the RING pixel ids with their xdggs attributes."""
     from .conventions import FIELDS, PIXEL_DIM, cell_attrs
 
     npix = 12 * int(nside) ** 2
     fields = list(FIELDS if fields is None else fields)
     long_name = "field, d/dtheta, (1/sin theta) d/dphi" + (
         "; covariant d2/dtheta2, d2/dphi2, d2/dtheta dphi" if len(fields) > len(FIELDS) else "")
-
-    def template(ids: np.ndarray) -> xr.Dataset:
-        maps = da.zeros((ids.size, len(fields), npix), dtype=np.float32, chunks=(max(ids.size, 1), len(fields), npix))
-        return xr.Dataset(
-            {"maps": (("sim", "field", PIXEL_DIM), maps, {"units": units, "long_name": long_name})},
-            coords={"sim": ids, "field": fields,
-                    PIXEL_DIM: (PIXEL_DIM, np.arange(npix, dtype=np.int64), cell_attrs(nside))})
-
-    return template
+    maps = np.zeros((0, len(fields), npix), dtype=np.float32)
+    return xr.Dataset(
+        {"maps": (("sim", "field", PIXEL_DIM), maps, {"units": units, "long_name": long_name})},
+        coords={"sim": np.zeros(0, np.int64), "field": fields,
+                PIXEL_DIM: (PIXEL_DIM, np.arange(npix, dtype=np.int64), cell_attrs(nside))})
 
 
 def write_observed_map(path, maps: np.ndarray, attrs: dict) -> str:
     """Write (or replace) the observed map ``(3, npix)`` of a map store as float32 with
-    ``attrs`` and its content hash ``observed_sha256``; returns the hash."""
+    ``attrs`` and its content hash ``observed_sha256``; returns the hash. An earlier one is
+    removed first: xarray would keep its attrs (those of a write that did not finish)."""
     from .conventions import PIXEL_DIM
 
     values = np.asarray(maps, dtype=np.float32)
     sha = digest(values)
-    group_attrs = dict(zarr.open_group(path, mode="r").attrs)  # xarray rewrites them: keep them
+    group = zarr.open_group(path, mode="r+")
+    group_attrs = dict(group.attrs)  # xarray rewrites them: keep them
+    if "observed" in group:
+        del group["observed"]
     var = xr.Variable(("field", PIXEL_DIM), values,
                       {**jsonable(attrs), "units": group_attrs.get("units", ""), "observed_sha256": sha})
-    exists = "observed" in zarr.open_group(path, mode="r")
     xr.Dataset({"observed": var}, attrs=group_attrs).to_zarr(
-        path, mode="a", consolidated=False, zarr_format=3, encoding={} if exists else {"observed": {"compressors": None}})
+        path, mode="a", consolidated=False, zarr_format=3, encoding={"observed": {"compressors": None}})
     return sha
 
 

@@ -151,3 +151,104 @@ def test_writer_header_and_further_hdus(tmp_path, sky):
         assert header["ORDERING"] == "RING" and header["NSIDE"] == NSIDE and header["OBJECT"] == "test"
         assert "POLCCONV" not in header and "COORDSYS" not in header and header["BAD_DATA"] == hp.UNSEEN
         np.testing.assert_array_equal(hdul[1].data["Q_STOKES"], (sky[1] * 1e-6).astype(np.float32))
+
+
+def astropy_maps(path, names, factor=1e6):
+    """The columns ``names`` of HDU 1 as astropy reads them, float64 × ``factor``, RING."""
+    from astropy.io import fits
+
+    from ensemble import sphere
+
+    with fits.open(path) as hdul:
+        nested = hdul[1].header["ORDERING"] == "NESTED"
+        cols = [np.asarray(hdul[1].data[n], dtype=np.float64).ravel() * factor for n in names]
+    return np.stack([sphere.nest_to_ring(c) if nested else c for c in cols])
+
+
+def write_formats(path, sky, formats, ordering, byteorder):
+    """I, Q, U in K_CMB with TFORMs ``formats`` (e.g. ``1024E``: 1024 pixels a row), from arrays
+    of ``byteorder``, with a TMASK column between I and Q."""
+    from astropy.io import fits
+
+    from ensemble import sphere
+
+    data = sphere.ring_to_nest(sky) if ordering == "NESTED" else sky
+    cols = []
+    for name, fmt, values in zip(IQU, formats, data * 1e-6):
+        repeat = int(fmt[:-1] or 1)
+        cols.append(fits.Column(name=name, format=fmt, unit="K_CMB",
+                                array=values.astype(f"{byteorder}f{4 if fmt[-1] == 'E' else 8}").reshape(-1, repeat)
+                                if repeat > 1 else values.astype(f"{byteorder}f{4 if fmt[-1] == 'E' else 8}")))
+        if name == "I_STOKES":
+            cols.append(fits.Column(name="TMASK", format=f"{fmt[:-1]}B", array=np.ones_like(cols[0].array, np.uint8)))
+    table = fits.BinTableHDU.from_columns(cols)
+    table.header.update({"PIXTYPE": "HEALPIX", "ORDERING": ordering, "NSIDE": NSIDE, "POLCCONV": "COSMO"})
+    fits.HDUList([fits.PrimaryHDU(), table]).writeto(path)
+    return path
+
+
+@pytest.mark.parametrize("ordering", ["NESTED", "RING"])
+@pytest.mark.parametrize("byteorder", [">", "<"])
+@pytest.mark.parametrize("formats", [("E", "E", "E"), ("D", "E", "D"), ("1024E", "1024E", "1024E"),
+                                     ("1024D", "1024E", "1024D")])
+def test_columns_are_the_astropy_columns_bit_for_bit(tmp_path, sky, ordering, byteorder, formats):
+    path = write_formats(tmp_path / "f.fits", sky, formats, ordering, byteorder)
+    m = read_qu(path, intensity=True)
+    expect = astropy_maps(path, IQU)
+    for got, want in zip((m.i, m.q, m.u), expect):
+        assert got.dtype == np.float64 and got.dtype.isnative and got.tobytes() == want.tobytes()
+    mask = read_healpix(path, [(("TMASK",), 1)], convert_units=False)  # an unsigned byte column, by astropy
+    assert mask.maps.tobytes() == astropy_maps(path, ["TMASK"], 1.0).tobytes()
+
+
+def test_component_map_columns_and_a_scaled_column_are_the_astropy_columns(tmp_path, sky, lookalike_map):
+    m = read_qu(lookalike_map, intensity=True)  # 3 of 10 columns
+    assert np.stack([m.i, m.q, m.u]).tobytes() == astropy_maps(lookalike_map, IQU).tobytes()
+    from astropy.io import fits
+
+    ints = fits.Column(name="Q_STOKES", format="J", unit="K_CMB", array=np.round(sky[1] * 1e6).astype(np.int32))
+    table = fits.BinTableHDU.from_columns([ints, fits.Column(name="U_STOKES", format="E", unit="K_CMB",
+                                                             array=(sky[2] * 1e-6).astype(np.float32))])
+    table.header.update({"PIXTYPE": "HEALPIX", "ORDERING": "RING", "POLCCONV": "COSMO"})
+    fits.HDUList([fits.PrimaryHDU(), table]).writeto(tmp_path / "scaled.fits")
+    fits.setval(tmp_path / "scaled.fits", "TSCAL1", value=1e-12, ext=1)  # integers of 1e-12 K
+    s = read_qu(tmp_path / "scaled.fits")
+    assert np.stack([s.q, s.u]).tobytes() == astropy_maps(tmp_path / "scaled.fits", IQU[1:]).tobytes()
+
+
+@pytest.fixture(scope="module")
+def lookalike_map(tmp_path_factory):
+    from ensemble import planck
+
+    d = tmp_path_factory.mktemp("map")
+    return planck.write_component_map(d / "map.fits", lookalike.sky_iqu(NSIDE, np.random.default_rng(2)),
+                                      mask=np.ones(12 * NSIDE**2))
+
+
+@pytest.mark.parametrize("block_bytes", [1, 100, 12 * 1000, 1 << 24])
+def test_columns_read_in_blocks_of_rows_equal_one_read(lookalike_map, block_bytes):
+    from astropy.io import fits
+
+    with fits.open(lookalike_map) as hdul:
+        expect = [np.array(hdul[1].data.field(i)) for i in (2, 0, 7)]
+        got = healpix_fits._read_columns(lookalike_map, hdul[1], [2, 0, 7], block_bytes=block_bytes)
+    for g, e in zip(got, expect):
+        assert g.dtype.isnative and g.tobytes() == e.astype(e.dtype.newbyteorder("=")).tobytes()
+
+
+def test_nested_rows_of_ring_pixels():
+    rows = healpix_fits._nested_rows(NSIDE)
+    np.testing.assert_array_equal(rows, hp.ring2nest(NSIDE, np.arange(12 * NSIDE**2)))
+    assert rows.dtype == np.int32 and not rows.flags.writeable and healpix_fits._nested_rows(NSIDE) is rows
+
+
+@pytest.mark.parametrize("ordering", ["NESTED", "RING"])
+def test_an_absurd_value_is_named_by_its_row(tmp_path, sky, ordering):
+    spiked = sky.copy()
+    spiked[2, 77] = 1e26  # μK: 1e20 in the file (K_CMB)
+    path = write(tmp_path / "a.fits", spiked, ordering=ordering)
+    row = hp.ring2nest(NSIDE, 77) if ordering == "NESTED" else 77
+    with pytest.raises(FitsFormatError, match=rf"a\.fits HDU 1 column U_STOKES: absurd value 1e\+20 at row {row} "):
+        read_qu(path)
+    spiked[2, 77] = sky[2].max() * 1e3  # far out, but not absurd
+    read_qu(write(tmp_path / "b.fits", spiked, ordering=ordering))

@@ -2,11 +2,12 @@
 
 import numpy as np
 import pytest
+import xarray as xr
 
 from ensemble import generators, masks, pipeline, statistics, store
 from ensemble.compute import Executor
 from ensemble.ensembles import Generated, MapStore
-from ensemble.measurement import MeasurementSpec
+from ensemble.measurement import MAX_MAPS, MeasurementSpec, labelled, measure_batch
 
 NSIDE, LMAX, NSIM = 32, 95, 64
 THRESHOLDS = statistics.Thresholds.uniform(-2, 2, 17)
@@ -61,6 +62,21 @@ def test_results_do_not_depend_on_chunking_or_scheduler(tmp_path, footprint, cli
     direct = statistics.measure(maps, footprint, THRESHOLDS)
     np.testing.assert_array_equal(reference["alpha"], direct.alpha.values)
     np.testing.assert_array_equal(reference["D"], direct.D.values)
+
+
+def test_a_batch_is_measured_in_parts_as_at_once(footprint):
+    """measure_batch draws and measures MAX_MAPS maps at a time: the same Dataset as one
+    measurement of every map, and the template has its structure without sims."""
+    spec = MeasurementSpec(footprint, THRESHOLDS)
+    ids = np.arange(5, 5 + 2 * MAX_MAPS + 3)
+    parts = measure_batch(ids, Generated(make_generator(), ids), spec)
+    whole = spec.measure(labelled(make_generator().draw_batch(ids).astype(np.float32), ids))
+    xr.testing.assert_equal(parts, whole)
+    assert parts.attrs.keys() == whole.attrs.keys()
+    template = spec.template(NSIDE)
+    assert template.sizes["sim"] == 0 and list(template.data_vars) == list(whole.data_vars)
+    for name, var in whole.variables.items():
+        assert (template[name].dims, template[name].dtype) == (var.dims, var.dtype), name
 
 
 def test_stored_equals_streamed(tmp_path, footprint, client):

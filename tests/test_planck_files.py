@@ -137,3 +137,20 @@ def test_kinds():
     assert planck.KINDS[0] == "+".join(planck.KINDS[1:])
     assert planck.kind_parts(planck.KINDS[0]) == planck.KINDS[1:]
     assert planck.PlanckSource.parts == {planck.KINDS[0]: planck.KINDS[1:]}
+
+
+def test_sums_are_rows_of_one_array_and_a_single_part_is_not_copied(lookalikes):
+    from ensemble.prepare import _stacked
+
+    d, files = lookalikes
+    parts = [read_qu(files[kind][0], intensity=True) for kind in ("cmb", "noise")]
+    for m in parts:
+        m.attrs.update(files=[m.attrs["file"]], sim=0)
+    total = planck.sum_simulation(parts)
+    for name in ("i", "q", "u"):
+        a, b = (getattr(m, name) for m in parts)
+        assert getattr(total, name).tobytes() == (a + b).tobytes()
+    assert np.shares_memory(_stacked(total.q, total.u), total.q)  # prepared without a copy
+    single = planck.sum_simulation(parts[:1])
+    assert single.q is parts[0].q and single.u is parts[0].u and single.i is parts[0].i
+    assert single.attrs == {"files": [str(files["cmb"][0])], "sim": 0, "notes": []}

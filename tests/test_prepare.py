@@ -118,7 +118,8 @@ def test_bad_inputs_are_errors(qu64):
         prepare_e(q, u, beam_in=np.ones(10), nside_out=32)
     bad = q.copy()
     bad[5] = hp.UNSEEN
-    with pytest.raises(ValueError, match="UNSEEN"):
+    with pytest.raises(ValueError, match=r"Q/U maps: 1 invalid value\(s\) \(1 UNSEEN\) in map \['Q'\] "
+                                         r"\(first: .* at map Q, pixel 5\)"):
         prepare_e(bad, u, beam_in=np.ones(400), nside_out=32)
     with pytest.raises(ValueError, match="beam_out_spin"):
         PreparationConfig(beam_out_spin=1)

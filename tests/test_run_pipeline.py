@@ -136,3 +136,26 @@ def test_progress_in_a_log_is_a_line_every_five_percent():
     for k, line in enumerate(lines, start=1):
         expect = rf"measure cut: {10 * k}/200 sims \({5 * k}%\), [0-9.e+]+ sims/s, \d+:\d\d left"
         assert re.fullmatch(expect, line), line
+
+
+def test_run_with_patches_reports_where(tmp_path):
+    """``measure.patches`` through the whole run: local statistics stored per patch, inferred
+    per patch and over the sky, and drawn on the sky in the report."""
+    path = demo_config(tmp_path, {"kind": "planted", "root_seed": 5, "params": {"strength": 1.0}})
+    cfg = yaml.safe_load(path.read_text())
+    cfg["measure"]["patches"] = {"nside": 1, "min_fraction": 0.5}
+    path.write_text(yaml.safe_dump(cfg))
+    assert cli.main(["run", str(path), "--quiet"]) == 0
+    sims = query.open_part(tmp_path / "results.zarr", "galcut-33", "sims")
+    assert sims.alpha_transported.dims == ("sim", "patch", "nu") and 0 < sims.sizes["patch"] < 12
+    assert float(sims.patch_fraction.min()) >= 0.5  # the equatorial base pixels are mostly masked
+    assert sims.attrs["patch_scheme"] == "healpix" and sims.attrs["patch_nside"] == 1
+    out = tmp_path / "results-report" / "galcut-33"
+    numbers = json.loads((out / "summary.json").read_text())
+    stored = query.open_part(tmp_path / "results.zarr", "galcut-33", "inference")
+    for name in ("alpha_local", "alpha_transported", "D_local"):
+        assert numbers[f"{name}_global_p"] == float(stored[f"{name}_global_p"])
+        assert (out / f"{name}_map.png").exists()
+    assert numbers["alpha_transported_global_p"] < 0.05  # the planted sky is anisotropic everywhere
+    page = (out / "report.html").read_text()
+    assert "Per patch" in page and "whole-sky p" in page

@@ -163,8 +163,9 @@ def test_a_job_cancelled_mid_run(tmp_path, cluster, threads, adapt):
 
 
 def test_memory_is_checked_before_any_job_is_submitted(tmp_path):
-    """A worker process of 400 MB cannot hold itself and one task of 32 Nside-128 maps: the run
-    fails at once with the numbers, and no job is submitted (SLURM is not even needed)."""
+    """A worker process of 400 MB cannot hold itself and one task (chunks of 32 Nside-128 maps,
+    drawn and measured in batches of MAX_MAPS): the run fails at once with the numbers, and no
+    job is submitted (SLURM is not even needed)."""
     run = {**RUN, "generator": {**RUN["generator"], "nside": 128},
            "measure": {**RUN["measure"], "chunk_size": 32}, "compute": jobqueue(tmp_path)}
     run["compute"]["jobqueue"]["options"]["memory"] = "400MB"
@@ -174,6 +175,6 @@ def test_memory_is_checked_before_any_job_is_submitted(tmp_path):
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 2, done.stderr
     assert done.stderr.strip().splitlines() == [
-        "ensemble measure: error: measure results.zarr: a worker process needs about 0.42 GB (0.30 GB itself and "
-        "1 task(s) at once of 0.12 GB) but is paused at 0.32 GB (80% of the 0.40 GB the cluster's memory option "
+        "ensemble measure: error: measure results.zarr: a worker process needs about 0.37 GB (0.30 GB itself and "
+        "1 task(s) at once of 0.07 GB) but is paused at 0.32 GB (80% of the 0.40 GB the cluster's memory option "
         "gives it); raise memory, or lower the chunk size or the cores per process"]

@@ -140,3 +140,18 @@ def test_laplacian_of_second_derivatives_is_minus_l_l_plus_1():
     maps = sphere.synthesis_with_derivatives(alm[None], nside, second=True)[0]
     laplacian = sphere.synthesis(sphere.almxfl(alm, -np.arange(lmax + 1) * (np.arange(lmax + 1) + 1.0)), nside)
     np.testing.assert_allclose(maps[3] + maps[4], laplacian, rtol=0, atol=1e-10 * np.abs(laplacian).max())
+
+
+def test_single_precision_derivatives_agree_with_double():
+    nside, lmax = 32, 95
+    alms = np.array([hp.synalm(1.0 / (np.arange(lmax + 1) + 10.0) ** 2, lmax=lmax, new=True) for _ in range(2)])
+    double = sphere.synthesis_with_derivatives(alms, nside, second=True)
+    single = sphere.synthesis_with_derivatives(alms, nside, dtype=np.float32, second=True, precision="single")
+    assert single.dtype == np.float32
+    assert np.all(np.abs(single - double).max(axis=(0, 2)) < 1e-6 * np.abs(double).max(axis=(0, 2)))  # each field
+    np.testing.assert_array_equal(single[1], sphere.synthesis_with_derivatives(alms[1], nside, dtype=np.float32,
+                                                                               second=True, precision="single"))
+    np.testing.assert_array_equal(sphere.synthesis_with_derivatives(alms, nside, second=True, precision="single"),
+                                  single)  # float64 output: the float32 maps, cast
+    with pytest.raises(ValueError, match="precision 'half'"):
+        sphere.synthesis_with_derivatives(alms, nside, precision="half")

@@ -2,6 +2,8 @@
 and attribute mismatches."""
 
 import os
+import shutil
+from functools import partial
 
 import numpy as np
 import pytest
@@ -78,6 +80,51 @@ def test_kill_while_growing_the_store_is_repaired(tmp_path):
     assert_same_store(tmp_path / "once.zarr", path)
 
 
+def test_a_table_killed_before_its_ids_were_written_is_completed(tmp_path):
+    build(tmp_path / "once.zarr", range(24))
+    path = tmp_path / "killed.zarr"
+    build(path, range(24))
+    group = zarr.open_group(path, mode="r+")
+    for name in ("sim", "complete", "maps"):  # as created, before the ids were appended
+        group[name].resize((0, *group[name].shape[1:]))
+    assert build(path, range(24)) == [0, 8, 16]
+    assert_same_store(tmp_path / "once.zarr", path)
+
+
+def test_a_large_table_is_created_in_few_files(tmp_path):
+    """Creating the table of 100,000 sims writes its ids in two files and no flag or data."""
+    path = tmp_path / "large.zarr"
+    table = store.open_table(path, None, partial(store.map_template, NSIDE, "uK"), range(100_000), chunk=8, attrs={},
+                             label="large")
+    assert table.sims.size == 100_000 and not table.complete.any() and len(table.pending()) == 12_500
+    chunks = {name: [p for p in (path / name).rglob("*") if p.is_file() and p.name != "zarr.json"]
+              for name in ("sim", "complete", "maps")}
+    assert [len(chunks[name]) for name in ("sim", "complete", "maps")] == [2, 0, 0], chunks
+
+
+def test_a_store_rebuilt_at_its_path_is_written_with_its_own_layout(tmp_path):
+    """A run's tasks open the table's arrays once; the next run at the same path, in the same
+    process, opens its own."""
+    path = tmp_path / "maps.zarr"
+    build(path, range(16), chunk_size=8)
+    shutil.rmtree(path)
+    build(path, range(12), chunk_size=4)
+    build(tmp_path / "once.zarr", range(12), chunk_size=4)
+    assert_same_store(tmp_path / "once.zarr", path)
+    assert zarr.open_array(path / "maps").chunks[0] == 4
+
+
+def test_chunks_are_written_in_the_stored_order_of_dims(tmp_path):
+    path = tmp_path / "maps.zarr"
+    table = store.open_table(path, None, partial(store.map_template, NSIDE, "uK"), range(16), chunk=8, attrs={},
+                             label="maps")
+    maps = np.random.default_rng(0).standard_normal((8, 3, 12 * NSIDE**2)).astype(np.float32)
+    transposed = xr.Dataset({"maps": (("cell_ids", "sim", "field"), maps.transpose(2, 0, 1))})
+    table.chunks().write(transposed, 8, 16)
+    np.testing.assert_array_equal(zarr.open_array(path / "maps")[8:], maps)
+    assert store.Table(path, None).complete.tolist() == [False] * 8 + [True] * 8
+
+
 def test_arbitrary_ids_with_gaps_append_and_resume(tmp_path):
     ids = [0, 1, 2, 4, 7, 8, 9, 12, 13, 20]  # gaps, as FFP10's missing CMB 00970
     path = tmp_path / "gaps.zarr"
@@ -119,6 +166,10 @@ def test_lost_observed_map_is_rewritten_and_another_one_refused(tmp_path):
     assert np.isnan(arrays(path)["observed"]).all()
     build(path, range(8), observed=(planted(), 0))
     np.testing.assert_array_equal(arrays(path)["observed"], expect)
+    observed = zarr.open_array(path / "observed", mode="r+")
+    observed.attrs.put({k: v for k, v in observed.attrs.items() if k != "observed_sha256"})  # a write cut short
+    build(path, range(8), observed=(planted(), 0))
+    assert store.observed_map(path) is not None and zarr.open_array(path / "observed").compressors == ()
     with pytest.raises(store.StoreMismatch, match="another observed map"):
         build(path, range(8), observed=(planted(), 1))
 
