@@ -4,9 +4,11 @@ streamed and from a map store, against the minimal reference pipeline of `minima
 draws the maps, or reads them from the same map store) and a naive healpy + numpy loop, all
 in one run and interleaved.
 
-Every run of `ensemble measure` and of `minimal.py` is a fresh process on 2 threads; the cost
-per simulation is the difference of a large and a small run over the difference of their
-sims, and the fixed cost is the small run's wall time less its sims at that cost. Start-up is
+Every run of `ensemble measure` (into a fresh result store) and of `minimal.py` is a fresh
+process on 2 threads; the cost per simulation is the difference of a large and a small run
+over the difference of their sims, in wall time and in CPU time (user and system, which a
+shared machine disturbs less), and the fixed cost is the small run's wall time less its sims
+at that cost. Start-up is
 a rerun that finds nothing to do (with its imports); the first-run compilation is a small run
 with an empty NUMBA_CACHE_DIR less a warm one.
 

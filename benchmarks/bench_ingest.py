@@ -8,7 +8,7 @@ kept and reused by later runs), then times, each in a fresh process on 2 threads
   them), s per file (the first read in a process also makes the cached NESTED → RING
   permutation);
 * the three stores ingested in one ``ensemble ingest`` run: one task per simulation, each
-  file read once (the cmb+noise maps summed from the two parts as read);
+  file read once and analysed once (the cmb+noise alms summed from the two parts');
 * the same three stores in three runs, one store each (in one process): the CMB and noise files
   are read twice.
 

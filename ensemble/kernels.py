@@ -118,7 +118,7 @@ def _add_to_bin(sums, i, a, b, c):
 @numba.njit(nogil=True, cache=True, inline="always")
 def _add_to_patch(lsums, p, i, a, b, c, q, u):
     """Add one pixel's W1 terms (a, b, c), a count of 1 and its transported traceless part
-    (q, u) to row i of patch p of ``lsums (npatch, nbin, 6)``."""
+    (q, u) to row i of patch p of ``lsums (npatch, nbin, 8)`` (columns 0-5)."""
     lsums[p, i, 0] += a
     lsums[p, i, 1] += b
     lsums[p, i, 2] += c
@@ -128,9 +128,9 @@ def _add_to_patch(lsums, p, i, a, b, c, q, u):
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
-def _add_d(ld, patch, w, gx, gy, gz, m):
-    """Add the D terms w g gᵀ of the first m pixels of a block (gradient 3-vectors gx, gy, gz)
-    to the rows ``patch`` of ``ld (npatch, 6)``, summing runs of one patch in registers."""
+def _add_d(ld, patch, d, m):
+    """Add the D terms ``d (6, BLOCK)`` of the first m pixels of a block to the rows ``patch``
+    of ``ld (npatch, 6)``, summing runs of one patch in registers."""
     p = patch[0]
     a0, a1, a2, a3, a4, a5 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     for j in range(m):
@@ -143,13 +143,12 @@ def _add_d(ld, patch, w, gx, gy, gz, m):
             ld[p, 5] += a5
             a0, a1, a2, a3, a4, a5 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
             p = patch[j]
-        wx, wy = w[j] * gx[j], w[j] * gy[j]
-        a0 += wx * gx[j]
-        a1 += wy * gy[j]
-        a2 += w[j] * gz[j] * gz[j]
-        a3 += wx * gy[j]
-        a4 += wx * gz[j]
-        a5 += wy * gz[j]
+        a0 += d[0, j]
+        a1 += d[1, j]
+        a2 += d[2, j]
+        a3 += d[3, j]
+        a4 += d[4, j]
+        a5 += d[5, j]
     ld[p, 0] += a0
     ld[p, 1] += a1
     ld[p, 2] += a2
@@ -204,7 +203,7 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
     xs, ta, tb, tc = np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK)
     values, tk = np.empty(BLOCK), np.empty(BLOCK)
     guess = np.empty(BLOCK, np.int64)
-    d = np.zeros((6, BLOCK))
+    d = np.zeros((6, BLOCK))  # D terms: partial sums per block position, or (local) the block's own terms
     dxx, dyy, dzz, dxy, dxz, dyz = d[0], d[1], d[2], d[3], d[4], d[5]
     sums = np.zeros((nnu + 1, 4))  # per bin: the three W1 sums and the pixel count; the
     #                                last row takes pixels in no bin
@@ -213,11 +212,12 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
     if local is not None:
         patch_of, rotation = local[0], local[1]
         npatch = local[2].shape[0]
-        lsums = np.zeros((npatch, nnu + 1, 6))  # per patch, as sums, and the transported traceless part
-        lk = np.zeros((npatch, nnu + 1))
+        # per patch: as sums, the transported traceless part and Σ κ|∇u| (column 6), in rows of
+        # one 64-byte line (3% faster than 7 columns)
+        lsums = np.zeros((npatch, nnu + 1, 8))
         lbelow = np.zeros((npatch, nnu + 1), np.int64)
         ld = np.zeros((npatch, 6))
-        gxs, gys, gzs = np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK)
+        dsum = np.zeros(6)  # the global D sums: Σ of the patches' (d then holds a block's terms)
     cos_phi, sin_phi = azimuth[0], azimuth[1]
     nbad = 0
     k = 0  # index of the block's first pixel among the unmasked ones
@@ -243,16 +243,21 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
                 gx = gt * ct * c - gp * s
                 gy = gt * ct * s + gp * c
                 gz = -gt * st
+                wx, wy = w * gx, w * gy
                 if local is None:
-                    wx, wy = w * gx, w * gy
                     dxx[j] += wx * gx
                     dyy[j] += wy * gy
                     dzz[j] += w * gz * gz
                     dxy[j] += wx * gy
                     dxz[j] += wx * gz
                     dyz[j] += wy * gz
-                else:
-                    gxs[j], gys[j], gzs[j] = gx, gy, gz
+                else:  # this pixel's terms, added per patch below
+                    dxx[j] = wx * gx
+                    dyy[j] = wy * gy
+                    dzz[j] = w * gz * gz
+                    dxy[j] = wx * gy
+                    dxz[j] = wx * gz
+                    dyz[j] = wy * gz
                 # W1 terms, |∇u|^-1 (gp², gt², gt gp), and the bin coordinate
                 g2 = gt * gt + gp * gp
                 inv = 1.0 / math.sqrt(g2)
@@ -287,7 +292,7 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
                     else:
                         _add_to_patch(lsums, p, row, ta[j], tb[j], tc[j], q, uq)
                         if curvature is not None:
-                            lk[p, row] += tk[j]
+                            lsums[p, row, 6] += tk[j]
                     if above is not None:
                         # ν_(i-1) < x < ν_(i+1): i or i + 1 thresholds are ≤ x
                         if values[j] == x:
@@ -315,10 +320,10 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
                     else:
                         _add_to_patch(lsums, p, i, ta[j], tb[j], tc[j], q, uq)
                         if curvature is not None:
-                            lk[p, i] += tk[j]
+                            lsums[p, i, 6] += tk[j]
                     i += 1
             if local is not None:  # D per patch: consecutive pixels mostly share one
-                _add_d(ld, pb, wb, gxs, gys, gzs, m)
+                _add_d(ld, pb, d, m)
     if local is not None:  # the global sums are the patches' sums
         ltensor, lqu, lcounts, ldtensor, labove, lcurvature = local[2], local[3], local[4], local[5], local[6], local[7]
         lnorm = domega / (16.0 * np.pi * dnu) * inv_std
@@ -333,7 +338,7 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
                 sums[i, 3] += lsums[p, i, 3]
             for c in range(6):
                 ldtensor[p, c] = ld[p, c] * inv_std * inv_std
-                d[c, 0] += ld[p, c]
+                dsum[c] += ld[p, c]
             if above is not None:
                 n = 0
                 for i in range(nnu - 1, -1, -1):
@@ -343,15 +348,18 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
                     below[i] += lbelow[p, i]
             if curvature is not None:
                 for i in range(nnu):
-                    lcurvature[p, i] = domega / dnu * inv_std * lk[p, i]
-                    ksum[i] += lk[p, i]
+                    lcurvature[p, i] = domega / dnu * inv_std * lsums[p, i, 6]
+                    ksum[i] += lsums[p, i, 6]
     norm = domega / (16.0 * np.pi * dnu) * inv_std
     for i in range(nnu):
         for c in range(3):
             tensor[i, c] = norm * sums[i, c]
         counts[i] = int(sums[i, 3])
     for c in range(6):
-        dtensor[c] = _total(d[c]) * inv_std * inv_std
+        if local is None:
+            dtensor[c] = _total(d[c]) * inv_std * inv_std
+        else:
+            dtensor[c] = dsum[c] * inv_std * inv_std
     if above is not None:
         n = 0
         for i in range(nnu - 1, -1, -1):

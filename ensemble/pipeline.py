@@ -21,7 +21,7 @@ from __future__ import annotations
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 from typing import Callable, Iterator
@@ -44,10 +44,31 @@ def _resolve(executor: Executor | None) -> Executor:
     return executor if executor is not None else Executor()
 
 
-def _run(executor: Executor, fn, chunks, *args, table: store.Table, label: str):
-    """Run ``fn((lo, hi, ids), *args, table's Chunks)`` for every chunk; Ctrl-C becomes
-    :class:`Interrupted`."""
-    items = [(lo, hi, table.sims[lo:hi]) for lo, hi in chunks]
+TASK_SIMS = 32
+"""Sims of one measurement task, at most (whole consecutive chunks; a larger chunk is one
+task): its fixed costs (the xarray datasets and a zarr write, about 20 ms) are then about 3%
+of its work with chunks of 8 as of 32 (:func:`joined_chunks`)."""
+
+
+def joined_chunks(chunks: list[tuple[int, int]], sims: int, workers: int) -> list[tuple[int, int]]:
+    """Consecutive chunks ``(lo, hi)`` joined into tasks of up to ``sims`` sims (a chunk is
+    never split), and of fewer if that would leave one of ``workers`` without a task."""
+    total = sum(hi - lo for lo, hi in chunks)
+    size = max(1, min(sims, total // max(workers, 1)))
+    tasks = []
+    for lo, hi in chunks:
+        if tasks and tasks[-1][1] == lo and hi - tasks[-1][0] <= size:
+            tasks[-1] = (tasks[-1][0], hi)
+        else:
+            tasks.append((lo, hi))
+    return tasks
+
+
+def _run(executor: Executor, fn, chunks, *args, table: store.Table, label: str, task_sims: int = 0):
+    """Run ``fn((lo, hi, ids), *args, table's Chunks)`` for every chunk, or for tasks of
+    ``task_sims`` sims (:func:`joined_chunks`); Ctrl-C becomes :class:`Interrupted`."""
+    tasks = joined_chunks(chunks, task_sims, executor.workers) if task_sims else chunks
+    items = [(lo, hi, table.sims[lo:hi]) for lo, hi in tasks]
     try:
         list(executor.map(fn, items, *args, table.chunks(), label=label, weights=[hi - lo for lo, hi, _ in items]))
     except KeyboardInterrupt:  # the running chunks have finished: count what the store holds
@@ -189,7 +210,7 @@ def measure(ensemble, results, spec: MeasurementSpec, *, group: str = "default",
             observed = beside.submit(_measure_observed, ensemble, spec, results, group,
                                      {**attrs, **provenance_attrs(config)})
             written = _run(executor, _measure_chunk, pending, executor.share(ensemble), executor.share(spec),
-                           table=table, label=f"measure {group}")
+                           table=table, label=f"measure {group}", task_sims=TASK_SIMS)
             if observed.result():
                 store.remove_parts(results, group, DERIVED_PARTS)
         return written
@@ -286,9 +307,11 @@ def _ingest_sim(item, ensembles: dict, targets: dict) -> tuple[int, dict, dict]:
     """Prepare simulation ``sim`` for every store of ``targets`` (store → (its Chunks, position)) and
     write it; stores of one kind of simulation (their ensembles' ``kind``, else the store's name;
     e.g. its T, E and B stores) share one read, and a kind whose parts are ingested too is
-    summed from them, each file read once. Returns ``(sim, {store: None or the read error},
-    {store: the readers' notes on its files}``)."""
-    from .planck import sum_simulation
+    summed from them, each file read once and each map analysed once per spin, lmax and niter
+    (a sum's alms are the sum of its parts': equal to the analysis of the summed maps to
+    rounding, 1e-16 relative). Returns ``(sim, {store: None or the read error}, {store: the
+    readers' notes on its files}``)."""
+    from .planck import common_nside
 
     sim, kinds = item
     kind_of = {k: ensembles[k].kind or k for k in ensembles}
@@ -298,27 +321,33 @@ def _ingest_sim(item, ensembles: dict, targets: dict) -> tuple[int, dict, dict]:
     sums = {k: ensembles[k].source.parts.get(kind_of[k], ()) for k in kinds}
     needs = {k: p if p and set(p) <= reader.keys() else (kind_of[k],) for k, p in sums.items()}
     order = sorted(kinds, key=lambda k: needs[k] != (kind_of[k],))  # sums last, from the parts already read
-    read, status, notes, part_notes = {}, {}, {}, {}
+    read, status, notes, part_notes, analysed = {}, {}, {}, {}, {}
     for i, kind in enumerate(order):
+        ensemble, key = ensembles[kind], ensembles[kind].analysis_key
         for p in needs[kind]:
             if p not in read:
                 read[p] = _read(ensembles[reader[p]], sim)
                 part_notes[p] = read[p][1].attrs.get("notes", []) if read[p][0] else []
         notes[kind] = list(dict.fromkeys(n for p in needs[kind] for n in part_notes[p]))
-        got = [read[p] for p in needs[kind]]
-        for p in set(needs[kind]) - {p for k in order[i + 1:] for p in needs[k]}:
-            del read[p]
-        failed = [msg for ok, msg in got if not ok]
+        failed = [read[p][1] for p in needs[kind] if not read[p][0]]
         if failed:
             status[kind] = "; ".join(failed)
             continue
-        maps = got[0][1] if len(got) == 1 else sum_simulation([m for _, m in got])
-        del got
+        for p in needs[kind]:
+            if (p, key) not in analysed:
+                analysed[p, key] = ensemble.analysis(read[p][1])
+        alms = [analysed[p, key] for p in needs[kind]]
+        parts = [read[p][1] for p in needs[kind]]
+        prepared = (ensemble.prepare(parts[0], alms[0]) if len(parts) == 1
+                    else ensemble.prepare_analysis(sum(alms[1:], alms[0]), common_nside(parts)))
+        del parts, alms
+        wanted = {p for k in order[i + 1:] for p in needs[k] if (p, ensembles[k].analysis_key) not in analysed}
+        for p in [p for p, (ok, maps) in read.items() if ok and maps.q is not None and p not in wanted]:
+            read[p] = True, replace(read[p][1], q=None, u=None, i=None, bad=None)  # no later store analyses it
         chunks, pos = targets[kind][sim]
-        prepared = ensembles[kind].prepare(maps).astype(np.float32)[None]
-        chunks.write(xr.Dataset({"maps": (("sim", "field", "cell_ids"), prepared)}), pos, pos + 1)
+        chunks.write(xr.Dataset({"maps": (("sim", "field", "cell_ids"), prepared.astype(np.float32)[None])}),
+                     pos, pos + 1)
         status[kind] = None
-        del maps
     return sim, status, notes
 
 

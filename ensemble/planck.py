@@ -32,7 +32,7 @@ from .sources import Source
 __all__ = [
     "KINDS", "PIPELINES", "COMP_MAP_COLUMNS", "CMB_PATTERN", "NOISE_PATTERN", "MASK_NAME", "DUST_NAME",
     "PlanckFormatWarning", "StokesMaps", "BeamTransfer", "component_map_name", "read_qu", "read_component_map",
-    "read_beam", "sum_simulation", "FFP10Simulations", "write_component_map", "PlanckSource", "SmicaSource",
+    "read_beam", "common_nside", "sum_simulation", "FFP10Simulations", "write_component_map", "PlanckSource", "SmicaSource",
     "NilcSource", "SevemSource", "CommanderSource",
 ]
 
@@ -179,21 +179,30 @@ def read_component_map(path, *, fwhm_arcmin: float | None = None, intensity: boo
     return maps
 
 
+def common_nside(parts: list[StokesMaps]) -> int:
+    """The Nside of one simulation's parts (each with attrs ``files`` and ``sim``); a
+    FitsFormatError naming the files if they differ."""
+    if len({m.nside for m in parts}) > 1:
+        files = [f for m in parts for f in m.attrs["files"]]
+        raise FitsFormatError(f"simulation {parts[0].attrs['sim']}: Nside differs between {files} "
+                              f"({[m.nside for m in parts]})")
+    return parts[0].nside
+
+
 def sum_simulation(parts: list[StokesMaps]) -> StokesMaps:
     """The sum of the Q, U (and I, if every part has it) of one simulation's parts (e.g. CMB k
     and noise k), each with attrs ``files`` and ``sim``; UNSEEN pixels of any part are UNSEEN in
     the sum; the parts' notes are concatenated. The sums are rows of one new array, U after Q,
     as the readers return them (the preparation then stacks Q, U without a copy); a single
     part keeps its arrays."""
+    common_nside(parts)
     sim = parts[0].attrs["sim"]
     files = [f for m in parts for f in m.attrs["files"]]
-    if len({m.nside for m in parts}) > 1:
-        raise FitsFormatError(f"simulation {sim}: Nside differs between {files} ({[m.nside for m in parts]})")
     bad = [m.bad for m in parts if m.bad is not None]
     attrs = {"files": files, "sim": sim, "notes": [n for m in parts for n in m.attrs.get("notes", [])]}
-    intensity = all(m.i is not None for m in parts)
     if len(parts) == 1:
         return StokesMaps(parts[0].q, parts[0].u, parts[0].nside, i=parts[0].i, bad=parts[0].bad, attrs=attrs)
+    intensity = all(m.i is not None for m in parts)
     stokes = (["i"] if intensity else []) + ["q", "u"]
     sums = np.empty((len(stokes), parts[0].q.size))
     for row, name in zip(sums, stokes):  # no temporaries

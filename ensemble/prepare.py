@@ -32,8 +32,8 @@ from .beams import gaussian_beam
 from .conventions import ALL_FIELDS, FIELDS, SKY_FIELDS
 from .validation import check_finite, check_nside
 
-__all__ = ["PreparationConfig", "transfer", "e_transfer", "analyse", "analyse_e", "prepare_alm", "prepare_map",
-           "prepare_e"]
+__all__ = ["PreparationConfig", "transfer", "e_transfer", "analyse_spin", "field_alm", "analyse", "analyse_e",
+           "prepare_alm", "prepare_map", "prepare_e"]
 
 
 @dataclass(frozen=True)
@@ -64,6 +64,11 @@ class PreparationConfig:
         return int(self.lmax) if self.lmax is not None else 3 * self.nside_out - 1
 
     @property
+    def spin(self) -> int:
+        """The spin of the analysis: 0 for T, 2 for E and B."""
+        return 0 if self.field == "T" else 2
+
+    @property
     def fields(self) -> tuple[str, ...]:
         """The map fields of the prepared maps."""
         return ALL_FIELDS if self.second_derivatives else FIELDS
@@ -73,10 +78,9 @@ class PreparationConfig:
         (T, E or B), ``fields`` (of the maps) and the rest."""
         d = asdict(self)
         d.pop("nthreads")
-        spin = 0 if self.field == "T" else 2
         return {"nside": self.nside_out, "lmax": self.ell_max, "fwhm_arcmin": self.fwhm_out_arcmin,
                 "field": self.field, "fields": list(self.fields),
-                "preparation": f"spin-{spin} map2alm, {self.field}_lm*b_out/(b_in*p_in), synthesis with derivatives",
+                "preparation": f"spin-{self.spin} map2alm, {self.field}_lm*b_out/(b_in*p_in), synthesis with derivatives",
                 **{f"prep_{k}": v for k, v in d.items()
                    if k not in ("nside_out", "fwhm_out_arcmin", "lmax", "field", "second_derivatives")}}
 
@@ -111,16 +115,21 @@ def e_transfer(beam_in: np.ndarray, nside_in: int, config: PreparationConfig) ->
     return transfer(beam_in, nside_in, replace(config, field="E"))
 
 
-def analyse(i, q, u, field: str, lmax: int, niter: int = 3, nthreads: int = 1) -> np.ndarray:
-    """a_lm ``(nalm,)`` of ``field`` from full-sky RING maps ``(npix,)``: T from I (spin 0), E or
-    B from Q, U (spin 2); ``niter`` iterations. The maps a field does not use may be None."""
-    if field == "T":
+def analyse_spin(i, q, u, spin: int, lmax: int, niter: int = 3, nthreads: int = 1) -> np.ndarray:
+    """The a_lm of full-sky RING maps ``(npix,)`` up to ``lmax``, ``niter`` iterations: spin 0,
+    T_lm ``(nalm,)`` from I; spin 2, [E_lm, B_lm] ``(2, nalm)`` from Q, U. The maps the spin
+    does not use may be None."""
+    if spin == 0:
+        if i is None:
+            raise ValueError("T needs the I map; read it with the source (intensity=True)")
         i = np.asarray(i, dtype=np.float64)
         if i.ndim != 1:
             raise ValueError(f"I must be a 1-D map, got shape {i.shape}")
         check_nside(i.size, "I map")
         check_finite(i[None], "I map", axes={"map": ["I"], "pixel": range(i.size)})
         return sphere.map2alm(i, lmax, niter=niter, nthreads=nthreads)
+    if q is None or u is None:
+        raise ValueError("E and B need the Q and U maps")
     q = np.asarray(q)
     u = np.asarray(u)
     if q.shape != u.shape or q.ndim != 1:
@@ -128,7 +137,18 @@ def analyse(i, q, u, field: str, lmax: int, niter: int = 3, nthreads: int = 1) -
     check_nside(q.size, "Q/U maps")
     qu = _stacked(q, u)
     check_finite(qu, "Q/U maps", axes={"map": ["Q", "U"], "pixel": range(q.size)})  # labels made only on error
-    return sphere.map2alm(qu, lmax, spin=2, niter=niter, nthreads=nthreads)[0 if field == "E" else 1]
+    return sphere.map2alm(qu, lmax, spin=2, niter=niter, nthreads=nthreads)
+
+
+def field_alm(alms: np.ndarray, field: str) -> np.ndarray:
+    """The a_lm of ``field`` (T, E or B) in the :func:`analyse_spin` of its spin."""
+    return alms if field == "T" else alms[0 if field == "E" else 1]
+
+
+def analyse(i, q, u, field: str, lmax: int, niter: int = 3, nthreads: int = 1) -> np.ndarray:
+    """a_lm ``(nalm,)`` of ``field`` from full-sky RING maps ``(npix,)``: T from I (spin 0), E or
+    B from Q, U (spin 2); ``niter`` iterations. The maps a field does not use may be None."""
+    return field_alm(analyse_spin(i, q, u, 0 if field == "T" else 2, lmax, niter, nthreads), field)
 
 
 def analyse_e(q: np.ndarray, u: np.ndarray, lmax: int, niter: int = 3, nthreads: int = 1) -> np.ndarray:

@@ -25,7 +25,8 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 
 from .beams import gaussian_beam
-from .prepare import PreparationConfig, prepare_map
+from .prepare import PreparationConfig, analyse_spin, field_alm, prepare_alm, prepare_map, transfer
+from .validation import check_nside
 
 if TYPE_CHECKING:
     from .planck import StokesMaps
@@ -47,7 +48,9 @@ class Source:
     parts: ClassVar[dict[str, tuple[str, ...]]] = {}
     """Kinds of simulation that are the sum of other kinds, e.g. ``{"cmb+noise": ("cmb",
     "noise")}``, the source being built with ``kind=...``: when those kinds are ingested too,
-    each part is read once for all of them (:func:`ensemble.planck.sum_simulation`)."""
+    each part is read and analysed once for all of them, and the sum's alms are the sum of the
+    parts' (:func:`ensemble.pipeline.ingest`; alone, a sum kind reads its parts and adds their
+    maps, :func:`ensemble.planck.sum_simulation`)."""
 
     def observed(self) -> StokesMaps:
         """The observed Q, U with their polarization beam ``beam``."""
@@ -84,8 +87,8 @@ class Source:
 
 class PreparedEnsemble:
     """Prepared maps ``(nf, npix_out)`` of ``config.field`` (T, E or B) [u, ∂θu, ∂φu/sinθ, …]
-    (μK, per radian) of a source's observed map and simulations, all through
-    :func:`ensemble.prepare.prepare_map` with one config.
+    (μK, per radian) of a source's observed map and simulations, all prepared with one config
+    (:func:`ensemble.prepare.prepare_map`, or from their :meth:`analysis`).
 
     An ensemble (:class:`ensemble.ensembles.Ensemble`): ``nside``, ``lmax``, ``sims`` (the
     source's simulation ids), :meth:`attrs`, :meth:`draw_batch`, :meth:`observed`. Ensembles
@@ -113,17 +116,44 @@ class PreparedEnsemble:
         """What sets the prepared maps: the source's attrs, the preparation's and the units."""
         return {**self.source.attrs(), **self.config.attrs(), "units": self.units}
 
-    def prepare(self, maps: StokesMaps) -> np.ndarray:
+    @property
+    def analysis_key(self) -> tuple[int, int, int]:
+        """(spin, lmax, niter): ensembles of equal keys start from the same :meth:`analysis` of a map."""
+        return self.config.spin, self.config.ell_max, self.config.niter
+
+    def analysis(self, maps: StokesMaps) -> np.ndarray:
+        """The alms that the preparation of ``maps`` starts from (:func:`ensemble.prepare.analysis`
+        of the field's spin: T, or E and B)."""
+        c = self.config
+        used = maps.i if c.spin == 0 else maps.q
+        if used is not None and check_nside(np.asarray(used).size, "the maps") != maps.nside:
+            raise ValueError(f"maps of Nside {maps.nside} hold {np.asarray(used).size} pixels")
+        return analyse_spin(maps.i, maps.q, maps.u, c.spin, c.ell_max, c.niter, c.nthreads)
+
+    def prepare(self, maps: StokesMaps, alms: np.ndarray | None = None) -> np.ndarray:
         """The prepared map ``(nf, npix_out)`` of ``maps`` read from the source (their beam of
-        the field, else the simulations')."""
-        temperature = self.config.field == "T"
-        beam = maps.i_beam if temperature else maps.beam
-        if beam is None:
-            if self._sim_beam is None:
-                self._sim_beam = (self.source.simulation_intensity_beam() if temperature
-                                  else self.source.simulation_beam())
-            beam = self._sim_beam
-        return prepare_map(maps.i, maps.q, maps.u, beam_in=beam, nside_in=maps.nside, config=self.config)
+        the field, else the simulations'); alms: their :meth:`analysis`, if made already."""
+        beam = maps.i_beam if self.config.field == "T" else maps.beam
+        if alms is None:
+            return prepare_map(maps.i, maps.q, maps.u, beam_in=self._beam(beam), nside_in=maps.nside,
+                               config=self.config)
+        return self.prepare_analysis(alms, maps.nside, beam)
+
+    def prepare_analysis(self, alms: np.ndarray, nside_in: int, beam: np.ndarray | None = None) -> np.ndarray:
+        """The prepared map ``(nf, npix_out)`` from the :meth:`analysis` ``alms`` of
+        Nside-``nside_in`` maps of beam ``beam`` (None: the simulations')."""
+        c = self.config
+        return prepare_alm(field_alm(alms, c.field), transfer(self._beam(beam), nside_in, c), c.nside_out,
+                           nthreads=c.nthreads, second_derivatives=c.second_derivatives)
+
+    def _beam(self, beam: np.ndarray | None) -> np.ndarray:
+        """``beam``, or the simulations' beam of the field (read once)."""
+        if beam is not None:
+            return beam
+        if self._sim_beam is None:
+            self._sim_beam = (self.source.simulation_intensity_beam() if self.config.field == "T"
+                              else self.source.simulation_beam())
+        return self._sim_beam
 
     def observed(self) -> tuple[np.ndarray, dict]:
         """The prepared observed map ``(nf, npix_out)`` float64 and the attrs of what was read

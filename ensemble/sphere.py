@@ -245,13 +245,15 @@ def map2alm(maps: np.ndarray, lmax: int, spin: int = 0, niter: int = 3, nthreads
     fft = np.flatnonzero(nphi < 2 * lmax + 2)
     fft_geom = {"nphi": nphi[fft], "phi0": geom["phi0"][fft],
                 "ringstart": np.concatenate([[0], np.cumsum(nphi[fft])[:-1]]).astype(np.uint64)}
-    for _ in range(niter):
+    for _ in range(niter):  # in place: the Legendre coefficients are 100 MB at Nside 2048
         leg = ducc0.sht.alm2leg(alm=alm, lmax=lmax, spin=spin, theta=geom["theta"], nthreads=nthreads)
-        back = leg * nphi.astype(np.float64)[None, :, None]
         if fft.size:
             rings = ducc0.sht.leg2map(leg=np.ascontiguousarray(leg[:, fft]), nthreads=nthreads, **fft_geom)
-            back[:, fft] = ducc0.sht.map2leg(map=rings, mmax=lmax, nthreads=nthreads, **fft_geom)
-        alm += b - ducc0.sht.leg2alm(leg=back * weight, lmax=lmax, spin=spin, theta=geom["theta"], nthreads=nthreads)
+        leg *= nphi.astype(np.float64)[None, :, None]
+        if fft.size:
+            leg[:, fft] = ducc0.sht.map2leg(map=rings, mmax=lmax, nthreads=nthreads, **fft_geom)
+        leg *= weight
+        alm += b - ducc0.sht.leg2alm(leg=leg, lmax=lmax, spin=spin, theta=geom["theta"], nthreads=nthreads)
     return alm[0] if spin == 0 else alm
 
 

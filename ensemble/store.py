@@ -228,14 +228,14 @@ IDS_CHUNK = 1 << 16
 
 
 def _encoding(template: xr.Dataset, chunk: int) -> dict:
-    """Chunks of ``chunk`` sims for every sim variable but the ids; no compression of maps
-    (float32 noise)."""
+    """Chunks of ``chunk`` sims for every sim variable but the ids, uncompressed: maps and
+    measurements are noise-like floats, beside small integer counts (zstd saves a fifth of a
+    result chunk's bytes and costs a third of its write)."""
     enc = {}
     for name, var in template.variables.items():
         if var.dims and var.dims[0] == "sim":
-            enc[name] = {"chunks": (IDS_CHUNK if name == "sim" else chunk, *var.shape[1:])}
-            if var.dtype == np.float32 and var.ndim == 3:
-                enc[name]["compressors"] = None
+            enc[name] = {"chunks": (IDS_CHUNK, *var.shape[1:])} if name == "sim" else {
+                "chunks": (chunk, *var.shape[1:]), "compressors": None}
     return enc
 
 

@@ -129,6 +129,35 @@ def test_each_simulation_file_is_read_once_for_all_stores(tmp_path, datadir, bui
         np.testing.assert_array_equal(mine.maps.values, theirs.maps.sel(sim=mine.sim).values)
 
 
+def test_each_map_is_analysed_once_and_a_sum_from_its_parts_alms(tmp_path, datadir, built, monkeypatch):
+    """With its parts ingested too, CMB+noise E and B come from the CMB and noise analyses: two
+    spin-2 analyses per simulation for four stores, and the maps of a one-store ingest (which
+    analyses the summed maps) to a float32 unit of their peak."""
+    from ensemble import sphere
+
+    stores = {"cmb+noise": tmp_path / "e.zarr", "cmb+noise B": tmp_path / "b.zarr", "cmb": tmp_path / "cmb.zarr",
+              "noise": tmp_path / "noise.zarr"}
+    ingest(config.RunConfig.model_validate(run_config(datadir, stores, sims=[0])))  # and the observed maps
+    calls = collections.Counter()
+    map2alm = sphere.map2alm
+
+    def counted(maps, lmax, spin=0, **kwargs):
+        calls[spin] += 1
+        return map2alm(maps, lmax, spin=spin, **kwargs)
+
+    monkeypatch.setattr(sphere, "map2alm", counted)
+    ingest(config.RunConfig.model_validate(run_config(datadir, stores, sims=[0, 1, 2])))
+    assert calls == {2: 4}, calls  # sims 1 and 2
+    alone = {"cmb+noise": tmp_path / "alone-e.zarr", "cmb+noise B": tmp_path / "alone-b.zarr"}
+    ingest(config.RunConfig.model_validate(run_config(datadir, alone, sims=[0, 1, 2])))
+    for key, path in alone.items():
+        summed, direct = open_maps(stores[key]).maps.values, open_maps(path).maps.values
+        ulp = np.spacing(np.abs(direct).max(axis=-1, keepdims=True))  # float32, at the peak of each field
+        assert (np.abs(summed - direct) <= ulp).all(), (key, (np.abs(summed - direct) / ulp).max())
+    np.testing.assert_array_equal(open_maps(stores["cmb+noise"]).maps.values,
+                                  open_maps(built[0]["cmb+noise"]).maps.sel(sim=[0, 1, 2]).values)
+
+
 SLOW_INGEST = """
 import sys, time
 from ensemble import cli, planck

@@ -79,6 +79,17 @@ def test_a_batch_is_measured_in_parts_as_at_once(footprint):
         assert (template[name].dims, template[name].dtype) == (var.dims, var.dtype), name
 
 
+def test_tasks_join_consecutive_chunks():
+    """Tasks are whole consecutive chunks, up to the task size, and at least one per worker."""
+    chunks = [(0, 8), (8, 16), (16, 24), (24, 32), (32, 40), (48, 56), (56, 64)]
+    assert pipeline.joined_chunks(chunks, 16, 1) == [(0, 16), (16, 32), (32, 40), (48, 64)]
+    assert pipeline.joined_chunks(chunks, 32, 1) == [(0, 32), (32, 40), (48, 64)]
+    assert pipeline.joined_chunks(chunks, 32, 4) == [(0, 8), (8, 16), (16, 24), (24, 32), (32, 40), (48, 56),
+                                                     (56, 64)]
+    assert pipeline.joined_chunks([(0, 64), (64, 100)], 32, 1) == [(0, 64), (64, 100)]
+    assert pipeline.joined_chunks([], 32, 2) == []
+
+
 def test_stored_equals_streamed(tmp_path, footprint, client):
     maps = tmp_path / "maps.zarr"
     pipeline.simulate(Generated(make_generator(), range(NSIM)), maps, chunk_size=16,
