@@ -95,6 +95,13 @@ class Runs:
         return np.array(process(self.command(variant, nsim, chunk), env)[:2])
 
 
+def small_sims(small: int, chunk: int) -> int:
+    """Sims of the small run at ``chunk``: at least two chunks, so that both threads work in it
+    too (one chunk is one task: a small run of one chunk would leave a thread idle and bias the
+    cost per simulation low)."""
+    return max(small, 2 * chunk)
+
+
 def naive(cl: np.ndarray, footprint, thresholds, nsim: int) -> float:
     """healpy synalm + alm2map_der1, then a numpy loop over thresholds, 1 thread; ms/sim."""
     import healpy as hp
@@ -171,10 +178,11 @@ def timings(args) -> None:
         naive_ms = []
         for _ in range(args.repeats):
             for chunk in args.chunks:
-                times = {(v, n): runs.time(v, n, chunk) for n in (args.small, args.nsim) for v in VARIANTS}
+                n_small = small_sims(args.small, chunk)
+                times = {(v, n): runs.time(v, n, chunk) for n in (n_small, args.nsim) for v in VARIANTS}
                 for v in VARIANTS:
-                    per_sim[v, chunk].append((times[v, args.nsim] - times[v, args.small]) / (args.nsim - args.small))
-                    small[v, chunk].append(times[v, args.small])
+                    per_sim[v, chunk].append((times[v, args.nsim] - times[v, n_small]) / (args.nsim - n_small))
+                    small[v, chunk].append(times[v, n_small])
             naive_ms.append(naive(cl, footprint, thresholds, args.naive_nsim))
         compile_s = []
         for _ in range(args.cold_repeats):
@@ -183,14 +191,15 @@ def timings(args) -> None:
             compile_s.append((cold - runs.time("streamed", args.small, 32))[0])
         start = startup(folder, runs)
     print(f"Nside {minimal.NSIDE}, lmax {minimal.LMAX}, {len(thresholds.nu)} thresholds, mask {footprint.name} "
-          f"(f_sky {footprint.fsky:.2f}); 2 threads; per sim from {args.nsim} - {args.small} sims; medians of "
-          f"{args.repeats} interleaved repeats")
+          f"(f_sky {footprint.fsky:.2f}); 2 threads; per sim from {args.nsim} - max({args.small}, 2 chunks) sims; "
+          f"medians of {args.repeats} interleaved repeats")
     print("  chunk | wall ms/sim: streamed (minimal), ratio [CPU ratio] | stored (minimal stored), ratio [CPU ratio] "
           "| fixed wall s: streamed, stored, minimal")
     for chunk in args.chunks:
         ms = {v: np.median(per_sim[v, chunk], axis=0) * 1e3 for v in VARIANTS}
         ratio = {v: np.median(np.divide(per_sim[v, chunk], per_sim[ref, chunk]), axis=0) for v, ref in REFERENCE.items()}
-        fixed = {v: stats.median(t[0] - d[0] * args.small for t, d in zip(small[v, chunk], per_sim[v, chunk]))
+        fixed = {v: stats.median(t[0] - d[0] * small_sims(args.small, chunk)
+                                 for t, d in zip(small[v, chunk], per_sim[v, chunk]))
                  for v in VARIANTS}
         print(f"  {chunk:5d} | {ms['streamed'][0]:6.2f} ({ms['minimal'][0]:6.2f}), {ratio['streamed'][0]:5.3f} "
               f"[{ratio['streamed'][1]:5.3f}] | {ms['stored'][0]:5.2f} ({ms['minimal stored'][0]:5.2f}), "
