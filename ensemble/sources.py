@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 
 from .beams import gaussian_beam
-from .prepare import PreparationConfig, analyse_spin, field_alm, prepare_alm, prepare_map, transfer
+from .prepare import PreparationConfig, analyse_spin, field_alm, prepare_alm, transfer
 from .validation import check_nside
 
 if TYPE_CHECKING:
@@ -88,7 +88,7 @@ class Source:
 class PreparedEnsemble:
     """Prepared maps ``(nf, npix_out)`` of ``config.field`` (T, E or B) [u, ∂θu, ∂φu/sinθ, …]
     (μK, per radian) of a source's observed map and simulations, all prepared with one config
-    (:func:`ensemble.prepare.prepare_map`, or from their :meth:`analysis`).
+    from their :meth:`analysis` (as :func:`ensemble.prepare.prepare_map`).
 
     An ensemble (:class:`ensemble.ensembles.Ensemble`): ``nside``, ``lmax``, ``sims`` (the
     source's simulation ids), :meth:`attrs`, :meth:`draw_batch`, :meth:`observed`. Ensembles
@@ -122,7 +122,7 @@ class PreparedEnsemble:
         return self.config.spin, self.config.ell_max, self.config.niter
 
     def analysis(self, maps: StokesMaps) -> np.ndarray:
-        """The alms that the preparation of ``maps`` starts from (:func:`ensemble.prepare.analysis`
+        """The alms that the preparation of ``maps`` starts from (:func:`ensemble.prepare.analyse_spin`
         of the field's spin: T, or E and B)."""
         c = self.config
         used = maps.i if c.spin == 0 else maps.q
@@ -134,10 +134,7 @@ class PreparedEnsemble:
         """The prepared map ``(nf, npix_out)`` of ``maps`` read from the source (their beam of
         the field, else the simulations'); alms: their :meth:`analysis`, if made already."""
         beam = maps.i_beam if self.config.field == "T" else maps.beam
-        if alms is None:
-            return prepare_map(maps.i, maps.q, maps.u, beam_in=self._beam(beam), nside_in=maps.nside,
-                               config=self.config)
-        return self.prepare_analysis(alms, maps.nside, beam)
+        return self.prepare_analysis(self.analysis(maps) if alms is None else alms, maps.nside, beam)
 
     def prepare_analysis(self, alms: np.ndarray, nside_in: int, beam: np.ndarray | None = None) -> np.ndarray:
         """The prepared map ``(nf, npix_out)`` from the :meth:`analysis` ``alms`` of
