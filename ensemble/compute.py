@@ -32,18 +32,15 @@ class Executor:
 
     num_threads: threads of the pool (default: all cores); progress: report on stderr;
     worker_memory, worker_threads: bytes and tasks at once of one worker process of a cluster
-    whose workers start later (checked by :func:`check_memory`); planned_workers: the tasks
-    that such a cluster runs at once when its workers have joined; start: called once, before
+    whose workers start later (checked by :func:`check_memory`); start: called once, before
     the first task or shared object is sent (it submits the jobs)."""
 
     def __init__(self, client=None, num_threads: int | None = None, progress: bool = True, *,
-                 worker_memory: int | None = None, worker_threads: int = 1, planned_workers: int = 0,
-                 start: Callable[[], None] | None = None):
+                 worker_memory: int | None = None, worker_threads: int = 1, start: Callable[[], None] | None = None):
         self.client = client
         self.num_threads = num_threads or os.cpu_count() or 1
         self.progress = progress
         self.worker_memory, self.worker_threads, self._start = worker_memory, worker_threads, start
-        self.planned_workers = planned_workers
 
     def _started(self) -> None:
         if self._start is not None:
@@ -52,10 +49,10 @@ class Executor:
 
     @property
     def workers(self) -> int:
-        """Tasks that run at once (on a cluster: its workers' threads, or those planned)."""
+        """Tasks that run at once."""
         if self.client is None:
             return self.num_threads
-        return max(1, self.planned_workers, sum(self.client.nthreads().values()))
+        return max(1, sum(self.client.nthreads().values()))
 
     def share(self, obj):
         """``obj`` as an argument of many tasks, sent once: the future of a task that returns
@@ -215,8 +212,7 @@ def _jobqueue_executor(jobqueue: dict, progress: bool) -> Iterator[Executor]:
 
         try:
             yield Executor(client, progress=progress, worker_memory=int(job.worker_memory / job.worker_processes),
-                           worker_threads=job.worker_process_threads,
-                           planned_workers=jobs * job.worker_processes * job.worker_process_threads, start=start)
+                           worker_threads=job.worker_process_threads, start=start)
         finally:
             if adaptive is not None:
                 adaptive.stop()

@@ -45,9 +45,11 @@ def _resolve(executor: Executor | None) -> Executor:
 
 
 TASK_SIMS = 32
-"""Sims of one measurement task, at most (whole consecutive chunks; a larger chunk is one
-task): its fixed costs (the xarray datasets and a zarr write, about 20 ms) are then about 3%
-of its work with chunks of 8 as of 32 (:func:`joined_chunks`)."""
+"""Sims of one measurement task on a thread pool, at most (whole consecutive chunks; a larger
+chunk is one task): its fixed costs (the xarray datasets and a zarr write, about 20 ms) are
+then about 3% of its work with chunks of 8 as of 32 (:func:`joined_chunks`). On a cluster a
+task is a chunk: a lost worker loses only its running chunks, and adaptive scaling follows
+the queue of chunks."""
 
 
 def joined_chunks(chunks: list[tuple[int, int]], sims: int, workers: int) -> list[tuple[int, int]]:
@@ -210,7 +212,8 @@ def measure(ensemble, results, spec: MeasurementSpec, *, group: str = "default",
             observed = beside.submit(_measure_observed, ensemble, spec, results, group,
                                      {**attrs, **provenance_attrs(config)})
             written = _run(executor, _measure_chunk, pending, executor.share(ensemble), executor.share(spec),
-                           table=table, label=f"measure {group}", task_sims=TASK_SIMS)
+                           table=table, label=f"measure {group}",
+                           task_sims=TASK_SIMS if executor.client is None else 0)
             if observed.result():
                 store.remove_parts(results, group, DERIVED_PARTS)
         return written
