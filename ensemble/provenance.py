@@ -7,9 +7,11 @@ import json
 import shlex
 import sys
 from datetime import datetime, timezone
+from functools import lru_cache
 from importlib.metadata import PackageNotFoundError, version
 
 
+@lru_cache(maxsize=1)
 def software_version() -> str:
     """Installed version of ``ensemble`` (``"unknown"`` when run from a source tree)."""
     try:

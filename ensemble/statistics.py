@@ -22,7 +22,7 @@ that is absurd for the map.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import partial
+from functools import lru_cache, partial
 from typing import Callable, Mapping
 
 import numpy as np
@@ -329,16 +329,29 @@ class Thresholds:
         return np.asarray(self.nu)
 
 
-def direction_grid(nside: int = 8) -> xr.Dataset:
-    """Unit vectors of a HEALPix RING grid ``(direction, xyz)`` with lon/lat (degrees)."""
+@lru_cache(maxsize=8)
+def _directions(nside: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit vectors ``(ndir, 3)`` of the HEALPix RING grid and their lon, lat (degrees),
+    read-only (shared by every measurement)."""
     vec = sphere.pixel_vectors(nside)
     lat = np.degrees(np.arcsin(np.clip(vec[:, 2], -1, 1)))
     lon = np.degrees(np.arctan2(vec[:, 1], vec[:, 0])) % 360.0
-    return xr.Dataset(
-        {"vector": (("direction", "xyz"), vec)},
-        coords={"direction": ("direction", np.arange(len(vec)), cell_attrs(nside)), "lon": ("direction", lon),
-                "lat": ("direction", lat), "xyz": ["x", "y", "z"]},
-    )
+    for a in (vec, lon, lat):
+        a.flags.writeable = False
+    return vec, lon, lat
+
+
+def _direction_coords(nside: int) -> dict:
+    """The coordinates of dim ``direction``: pixel ids (with their xdggs attributes), lon, lat."""
+    vec, lon, lat = _directions(nside)
+    return {"direction": ("direction", np.arange(len(vec)), cell_attrs(nside)), "lon": ("direction", lon),
+            "lat": ("direction", lat)}
+
+
+def direction_grid(nside: int = 8) -> xr.Dataset:
+    """Unit vectors of a HEALPix RING grid ``(direction, xyz)`` with lon/lat (degrees)."""
+    return xr.Dataset({"vector": (("direction", "xyz"), _directions(nside)[0])},
+                      coords={**_direction_coords(nside), "xyz": ["x", "y", "z"]})
 
 
 def as_maps(maps, names=None) -> xr.DataArray:
@@ -361,17 +374,15 @@ def as_maps(maps, names=None) -> xr.DataArray:
             "field" not in maps.coords and maps.sizes["field"] not in (len(FIELDS), len(ALL_FIELDS))):
         raise ValueError(f"maps: expected dims {expected}, got {dict(maps.sizes)}")
     maps = maps.transpose("sim", "field", PIXEL_DIM)
-    if "field" not in maps.coords:
-        maps = maps.assign_coords(field=list(ALL_FIELDS[:maps.sizes["field"]]))
-    if list(maps.field.values) != list(fields):
-        missing = [f for f in fields if f not in maps.field.values]
+    held = maps.field.values.tolist() if "field" in maps.coords else list(ALL_FIELDS[:maps.sizes["field"]])
+    if held != list(fields):
+        missing = [f for f in fields if f not in held]
         if missing:
             users = [n for n in names if set(missing) & set(STATISTICS[n].fields)]
-            raise ValueError(f"maps: no field {missing} (fields {maps.field.values.tolist()}); needed by {users}")
-        maps = maps.sel(field=list(fields))
-    if "sim" not in maps.coords:
-        maps = maps.assign_coords(sim=np.arange(maps.sizes["sim"]))
-    return maps.assign_coords(field=list(fields))
+            raise ValueError(f"maps: no field {missing} (fields {held}); needed by {users}")
+        maps = maps.assign_coords(field=held).sel(field=list(fields))
+    ids = {} if "sim" in maps.coords else {"sim": np.arange(maps.sizes["sim"])}
+    return maps.assign_coords(field=list(fields), **ids)
 
 
 def kernel_arguments(footprint: Footprint, thresholds: Thresholds) -> tuple:
@@ -514,37 +525,41 @@ def measure(
               "j": ["x", "y", "z"]}
     sizes = {**SIZES, "nu": len(thresholds.nu)}
     if directions_nside is not None:
-        grid = direction_grid(directions_nside)
-        context["directions"] = grid.vector.values
-        sizes["direction"] = grid.sizes["direction"]
+        context["directions"] = _directions(directions_nside)[0]
+        sizes["direction"] = context["directions"].shape[0]
+        coords.update(_direction_coords(directions_nside))
     if patches is not None:
         layout = context["patches"] = patches.layout(footprint)
         sizes["patch"] = layout.size
-        coords["patch"] = ("patch", layout.ids, {"long_name": "patch (coarse pixel or centre index)"})
+        coords.update(patch=("patch", layout.ids, {"long_name": "patch (coarse pixel or centre index)"}),
+                      patch_lon=("patch", layout.lon), patch_lat=("patch", layout.lat),
+                      patch_pixels=("patch", layout.pixels), patch_fraction=("patch", layout.fraction))
     sums = tuple(k for k in KERNEL_OUTPUTS if any(k in STATISTICS[n].requires for n in names))
     derived = tuple(s for s in STATISTICS.values() if set(s.requires) <= {*context, *sums})
     stats = tuple(s for s in derived if s.name in names)
-    if maps.chunks is not None:
-        maps = maps.chunk({"field": -1, PIXEL_DIM: -1})
-    outputs = xr.apply_ufunc(
-        partial(_measure_block, footprint=footprint, thresholds=thresholds, context=context, sums=sums,
-                stats=derived, measured=tuple(s.name for s in stats), what=what, single=single),
-        maps,
-        maps.sim,
-        input_core_dims=[["field", PIXEL_DIM], []],
-        output_core_dims=[list(s.dims) for s in stats],
-        dask="parallelized",
-        output_dtypes=[s.dtype for s in stats],
-        dask_gufunc_kwargs={"output_sizes": {d: {**sizes, **s.sizes}[d] for s in stats for d in s.dims}},
+    block = partial(_measure_block, footprint=footprint, thresholds=thresholds, context=context, sums=sums,
+                    stats=derived, measured=tuple(s.name for s in stats), what=what, single=single)
+    if maps.chunks is None:  # numpy: the kernel at once (apply_ufunc's objects took 2/3 of the kernel's time)
+        values = block(maps.values, maps.sim.values)
+    else:
+        outputs = xr.apply_ufunc(
+            block,
+            maps.chunk({"field": -1, PIXEL_DIM: -1}),
+            maps.sim,
+            input_core_dims=[["field", PIXEL_DIM], []],
+            output_core_dims=[list(s.dims) for s in stats],
+            dask="parallelized",
+            output_dtypes=[s.dtype for s in stats],
+            dask_gufunc_kwargs={"output_sizes": {d: {**sizes, **s.sizes}[d] for s in stats for d in s.dims}},
+        )
+        values = tuple(out.data for out in (outputs if isinstance(outputs, tuple) else (outputs,)))
+    values = values if isinstance(values, tuple) else (values,)  # one statistic: one array
+    dims = {d for s in stats for d in s.dims}
+    ds = xr.Dataset(
+        {s.name: (("sim", *s.dims), v, {"long_name": s.long_name, **s.attrs}) for s, v in zip(stats, values)},
+        coords={**{k: c.variable for k, c in maps.coords.items() if set(c.dims) <= {"sim"}},
+                **{k: c for k, c in coords.items() if (c[0] if isinstance(c, tuple) else k) in dims}},
     )
-    outputs = outputs if isinstance(outputs, tuple) else (outputs,)
-    ds = xr.Dataset({s.name: out.assign_attrs(long_name=s.long_name, **s.attrs) for s, out in zip(stats, outputs)})
-    ds = ds.assign_coords({k: v for k, v in coords.items() if k in ds.dims})
-    if "direction" in ds.dims:
-        ds = ds.assign_coords({k: grid[k] for k in ("direction", "lon", "lat")})
-    if "patch" in ds.dims:
-        ds = ds.assign_coords(patch_lon=("patch", layout.lon), patch_lat=("patch", layout.lat),
-                              patch_pixels=("patch", layout.pixels), patch_fraction=("patch", layout.fraction))
     ds.attrs = {
         **maps.attrs,
         **footprint.attrs(),

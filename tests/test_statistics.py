@@ -18,11 +18,18 @@ def batch(si_generator):
 
 @pytest.mark.parametrize("chunk", [1, 5, 12])
 def test_dask_equals_numpy(batch, galactic_footprint, chunk):
+    """The same numbers, coordinates and attrs: the maps' attrs go to the dataset, not to its
+    statistics (α has no units of the maps)."""
     thresholds = statistics.Thresholds.uniform()
-    eager = statistics.measure(batch, galactic_footprint, thresholds)
-    lazy = statistics.measure(batch.chunk({"sim": chunk}), galactic_footprint, thresholds)
+    maps = batch.assign_attrs(units="K_CMB")
+    eager = statistics.measure(maps, galactic_footprint, thresholds)
+    lazy = statistics.measure(maps.chunk({"sim": chunk}), galactic_footprint, thresholds)
     assert lazy.alpha.chunks is not None
-    xr.testing.assert_identical(lazy.compute().drop_attrs(), eager.drop_attrs())
+    xr.testing.assert_identical(lazy.compute().drop_attrs(deep=False), eager.drop_attrs(deep=False))
+    assert eager.attrs["units"] == "K_CMB" and "units" not in eager.alpha.attrs
+    assert eager.tensor.attrs["units"] == "sr^(1/2)"
+    assert {k: v for k, v in lazy.attrs.items() if k != "created"} == {
+        k: v for k, v in eager.attrs.items() if k != "created"}
 
 
 def test_layout_and_labels(batch, galactic_footprint):
