@@ -342,15 +342,16 @@ def _directions(nside: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def _direction_coords(nside: int) -> dict:
-    """The coordinates of dim ``direction``: pixel ids (with their xdggs attributes), lon, lat."""
+    """The coordinates of dim ``direction``: pixel ids (with their xdggs attributes), lon, lat
+    (copies: a result's arrays are its own)."""
     vec, lon, lat = _directions(nside)
-    return {"direction": ("direction", np.arange(len(vec)), cell_attrs(nside)), "lon": ("direction", lon),
-            "lat": ("direction", lat)}
+    return {"direction": ("direction", np.arange(len(vec)), cell_attrs(nside)), "lon": ("direction", lon.copy()),
+            "lat": ("direction", lat.copy())}
 
 
 def direction_grid(nside: int = 8) -> xr.Dataset:
     """Unit vectors of a HEALPix RING grid ``(direction, xyz)`` with lon/lat (degrees)."""
-    return xr.Dataset({"vector": (("direction", "xyz"), _directions(nside)[0])},
+    return xr.Dataset({"vector": (("direction", "xyz"), _directions(nside)[0].copy())},
                       coords={**_direction_coords(nside), "xyz": ["x", "y", "z"]})
 
 
@@ -537,6 +538,10 @@ def measure(
     sums = tuple(k for k in KERNEL_OUTPUTS if any(k in STATISTICS[n].requires for n in names))
     derived = tuple(s for s in STATISTICS.values() if set(s.requires) <= {*context, *sums})
     stats = tuple(s for s in derived if s.name in names)
+    if statistics is not None and len(stats) < len(names):  # asked for by name: f without directions
+        lacking = [n for n in names if n not in {s.name for s in stats}]
+        raise ValueError(f"the statistics {lacking} need directions (directions_nside is None; "
+                         "measure.directions_nside in the config)")
     block = partial(_measure_block, footprint=footprint, thresholds=thresholds, context=context, sums=sums,
                     stats=derived, measured=tuple(s.name for s in stats), what=what, single=single)
     if maps.chunks is None:  # numpy: the kernel at once (apply_ufunc's objects took 2/3 of the kernel's time)

@@ -141,3 +141,25 @@ def test_errors_name_sim_ids_not_positions(small, chunk):
         flat = maps.copy()
         flat[2] = 1.0
         statistics.measure(labelled(flat, chunk), footprint, thresholds, what="store X").compute()
+
+
+def test_results_own_their_direction_coordinates(small):
+    """The direction grid is computed once per Nside, but each result holds its own lon and lat:
+    editing one changes neither the next measurement nor its f(n)."""
+    maps, footprint, thresholds = small
+    first = statistics.measure(maps, footprint, thresholds, directions_nside=2)
+    first.lon.values += 180.0
+    grid = statistics.direction_grid(2)
+    grid.vector.values[:] = 0.0
+    again = statistics.measure(maps, footprint, thresholds, directions_nside=2)
+    np.testing.assert_allclose(again.lon.values, (first.lon.values - 180.0))
+    xr.testing.assert_identical(again.f, first.f.assign_coords(lon=again.lon))
+    assert not np.shares_memory(again.lat.values, first.lat.values)
+
+
+def test_directional_function_without_directions_is_refused(small):
+    maps, footprint, thresholds = small
+    with pytest.raises(ValueError, match=r"the statistics \['f'\] need directions"):
+        statistics.measure(maps, footprint, thresholds, directions_nside=None, statistics=["alpha", "f"])
+    plain = statistics.measure(maps, footprint, thresholds, directions_nside=None)  # the default: no f
+    assert "f" not in plain and "direction" not in plain.dims
