@@ -538,10 +538,9 @@ def measure(
     sums = tuple(k for k in KERNEL_OUTPUTS if any(k in STATISTICS[n].requires for n in names))
     derived = tuple(s for s in STATISTICS.values() if set(s.requires) <= {*context, *sums})
     stats = tuple(s for s in derived if s.name in names)
-    if statistics is not None and len(stats) < len(names):  # asked for by name: f without directions
-        lacking = [n for n in names if n not in {s.name for s in stats}]
-        raise ValueError(f"the statistics {lacking} need directions (directions_nside is None; "
-                         "measure.directions_nside in the config)")
+    if not stats:  # a selection of f alone, without directions
+        raise ValueError(f"nothing to measure: the statistics {list(names)} need directions (directions_nside is "
+                         "None; measure.directions_nside in the config)")
     block = partial(_measure_block, footprint=footprint, thresholds=thresholds, context=context, sums=sums,
                     stats=derived, measured=tuple(s.name for s in stats), what=what, single=single)
     if maps.chunks is None:  # numpy: the kernel at once (apply_ufunc's objects took 2/3 of the kernel's time)

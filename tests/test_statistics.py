@@ -157,9 +157,12 @@ def test_results_own_their_direction_coordinates(small):
     assert not np.shares_memory(again.lat.values, first.lat.values)
 
 
-def test_directional_function_without_directions_is_refused(small):
+def test_without_directions_f_is_left_out(small):
+    """Without directions f(n) is not measured (as in the default selection); a selection of f
+    alone is an error that says why, not an IndexError."""
     maps, footprint, thresholds = small
-    with pytest.raises(ValueError, match=r"the statistics \['f'\] need directions"):
-        statistics.measure(maps, footprint, thresholds, directions_nside=None, statistics=["alpha", "f"])
-    plain = statistics.measure(maps, footprint, thresholds, directions_nside=None)  # the default: no f
-    assert "f" not in plain and "direction" not in plain.dims
+    with pytest.raises(ValueError, match=r"nothing to measure: the statistics \['f'\] need directions"):
+        statistics.measure(maps, footprint, thresholds, directions_nside=None, statistics=["f"])
+    for names in (None, ["alpha", "f"]):
+        ds = statistics.measure(maps, footprint, thresholds, directions_nside=None, statistics=names)
+        assert "f" not in ds and "direction" not in ds.dims and "alpha" in ds
