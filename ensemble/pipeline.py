@@ -46,7 +46,7 @@ def _resolve(executor: Executor | None) -> Executor:
 
 TASK_SIMS = 32
 """Sims of one measurement task on a thread pool, at most (whole consecutive chunks; a larger
-chunk is one task): its fixed costs (the xarray datasets and a zarr write, about 20 ms) are
+chunk is one task): its fixed costs (the result datasets and a zarr write, about 15 ms) are
 then about 3% of its work with chunks of 8 as of 32 (:func:`joined_chunks`). On a cluster a
 task is a chunk: a lost worker loses only its running chunks, and adaptive scaling follows
 the queue of chunks."""
