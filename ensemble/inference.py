@@ -18,7 +18,9 @@ Combination over thresholds
     Fisher's method (scipy.stats.combine_pvalues) assumes independent thresholds. The
     calibrated combined p-value ranks the data's Fisher statistic among the simulations' own
     Fisher statistics, each simulation's per-threshold p-values computed against the other
-    N − 1 simulations with the same estimator; it holds whatever the threshold correlations.
+    N − 1 simulations; it holds whatever the threshold correlations. Both combine add-one
+    p-values, whatever the estimator of the reported ones: k/N is 0 for a map beyond every
+    simulation at one threshold, and −2 ln 0 = ∞ would tie it with every other such map.
 Local statistics (a ``patch`` dim)
     The same per patch, and a whole-sky p calibrated on the simulations' own smallest patch
     p (:func:`local_inference`).
@@ -98,20 +100,12 @@ def _reduce(observed: xr.DataArray, sims: xr.DataArray, *, tail: str, estimator:
     return out.assign_coords(result=RESULT)
 
 
-def _loo_fisher(values: np.ndarray, estimator: str) -> np.ndarray:
+def _loo_fisher(values: np.ndarray) -> np.ndarray:
     """Fisher statistic −2 Σ ln p of every simulation against the others: ``(nsim,)``.
 
-    values: ``(nsim, nnu)``; p per threshold (of a lower value) with the same estimator over
-    the N − 1 others."""
-    n = values.shape[0]
-    if estimator == "add-one":
-        at_most = scipy.stats.rankdata(values, axis=0, method="max")  # includes itself
-        p = at_most / n
-    else:
-        below = scipy.stats.rankdata(values, axis=0, method="min") - 1
-        p = below / (n - 1)
-    with np.errstate(divide="ignore"):
-        return -2.0 * np.log(p).sum(axis=1)
+    values: ``(nsim, nnu)``; p per threshold (of a lower value), add-one over the N − 1 others:
+    (#{others ≤ it} + 1) / N."""
+    return -2.0 * np.log(_pooled_p(values)).sum(axis=1)
 
 
 def _pooled_p(values: np.ndarray) -> np.ndarray:
@@ -176,19 +170,19 @@ def local_inference(observed: xr.DataArray, sims: xr.DataArray, *, tail: str = "
     return out
 
 
-def combine_thresholds(
-    sims: xr.DataArray, p_observed: xr.DataArray, *, tail: str = "lower", estimator: str = "add-one",
-) -> xr.Dataset:
+def combine_thresholds(sims: xr.DataArray, p_observed: xr.DataArray, *, tail: str = "lower") -> xr.Dataset:
     """Fisher and calibrated combined p-values over the ``nu`` of the inputs (scalars).
 
-    sims ``(sim, nu)``, p_observed ``(nu)`` the data's p-values with the same ``tail``:
-    computed eagerly (small)."""
+    sims ``(sim, nu)``, p_observed ``(nu)`` the data's add-one p-values with the same ``tail``
+    (in (0, 1]): computed eagerly (small)."""
     sign = 1.0 if tail == "lower" else -1.0
     sims_np = sign * np.asarray(sims.transpose("sim", "nu").values, dtype=np.float64)
     p_obs = np.asarray(p_observed.values, dtype=np.float64)
-    fisher_obs = float(-2.0 * np.log(p_obs).sum()) if np.all(p_obs > 0) else np.inf
+    if not np.all(p_obs > 0):
+        raise ValueError(f"{sims.name}: Fisher's combination needs p-values above 0 (add-one), got {p_obs.min():g}")
+    fisher_obs = float(-2.0 * np.log(p_obs).sum())
     fisher_p = float(scipy.stats.combine_pvalues(p_obs, method="fisher").pvalue)
-    fisher_sims = _loo_fisher(sims_np, estimator)
+    fisher_sims = _loo_fisher(sims_np)
     n = fisher_sims.size
     calibrated = (np.sum(fisher_sims >= fisher_obs) + 1.0) / (n + 1.0)
     k = sims_np.shape[1]
@@ -306,9 +300,10 @@ def infer(
     if not combine:
         return out
     sel = {"nu": slice(*nu_range)}
-    for stat in (s for s in stats if s.combine):
-        parts = combine_thresholds(sims[stat.name].sel(sel), out[stat.name].sel(result="p").sel(sel),
-                                   tail=stat.tail, estimator=estimator)
+    for stat in (s for s in stats if s.combine):  # of add-one p-values (module doc)
+        p = out[stat.name] if estimator == "add-one" else _reduce(
+            observed[stat.name], sims[stat.name], tail=stat.tail, estimator="add-one", limits=limits)
+        parts = combine_thresholds(sims[stat.name].sel(sel), p.sel(result="p").sel(sel), tail=stat.tail)
         out = out.merge(parts.rename({k: f"{stat.name}_{k}" for k in parts.data_vars}))
         out[f"{stat.name}_correlation"] = threshold_correlation(sims[stat.name])
     for stat in (s for s in stats if s.beta and beta):

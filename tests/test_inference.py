@@ -1,5 +1,7 @@
 """Inference: hand counts, calibration on SI maps, power against a planted anisotropy, laziness."""
 
+import warnings
+
 import dask
 import numpy as np
 import pytest
@@ -125,3 +127,21 @@ def test_calibration_uses_the_statistic_tail():
     lower = inference.combine_thresholds(sims, p_observed, tail="lower")
     assert float(upper.fisher_statistic) == pytest.approx(3.0)
     assert float(upper.calibrated_p) == pytest.approx(1 / 5) and float(lower.calibrated_p) == pytest.approx(2 / 5)
+
+
+def test_combination_of_a_map_beyond_every_simulation_with_the_exact_estimator():
+    """The exact k/N is 0 where the data lies beyond every simulation, so the combinations rank
+    add-one p-values whatever the estimator: a map below all 40 simulations at every threshold
+    gets the smallest calibrated p, 1/41 (−2 ln 0 = ∞ tied it with every simulation that is
+    the lowest at some threshold, 0.41 in a hostile-user run), and no warning."""
+    rng = np.random.default_rng(5)
+    sims = table(rng.normal(0.5, 0.05, (40, 9)), rng.normal(1.1, 0.02, 40))
+    obs = table(np.full(9, 0.1), 1.1, sims=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        exact = inference.infer(obs, sims, estimator="exact", beta=False, nu_range=(-1.0, 1.0))
+    add_one = inference.infer(obs, sims, beta=False, nu_range=(-1.0, 1.0))
+    assert np.all(exact.alpha.sel(result="p").values == 0.0)  # the reported p-values stay exact
+    assert float(exact.alpha_calibrated_p) == pytest.approx(1 / 41)
+    for name in ("alpha_calibrated_p", "alpha_fisher_p", "alpha_fisher_statistic", "alpha_fisher_ks"):
+        assert float(exact[name]) == float(add_one[name]), name
