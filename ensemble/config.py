@@ -63,9 +63,15 @@ class GeneratorConfig(_Model):
                 "root_seed": self.root_seed, "spectrum": self.spectrum, "units": self.units, **self.params}
 
 
+MAP_LAYOUT = ("field", "second_derivatives", "precision")
+"""Generator params that make the maps what they are (T, E or B; the derivative fields; the
+transforms' precision): an observed map takes the run's unless its own params set them."""
+
+
 class ObservedConfig(_Model):
     """The 'observed' map of a synthetic run: simulation ``sim`` of the run's generator with
-    ``kind``, ``root_seed``, ``params`` replaced (Nside, lmax, beam and units are the run's)."""
+    ``kind``, ``root_seed``, ``params`` replaced (Nside, lmax, beam and units are the run's, and
+    so are the :data:`MAP_LAYOUT` params unless ``params`` sets them)."""
 
     kind: str | None = None
     root_seed: int | None = Field(None, ge=0)
@@ -73,8 +79,10 @@ class ObservedConfig(_Model):
     sim: int = Field(0, ge=0)
 
     def generator(self, run: GeneratorConfig) -> GeneratorConfig:
+        params = None if self.params is None else {
+            **{k: run.params[k] for k in MAP_LAYOUT if k in run.params}, **self.params}
         update = {k: v for k, v in (("kind", self.kind), ("root_seed", self.root_seed),
-                                     ("params", self.params)) if v is not None}
+                                     ("params", params)) if v is not None}
         return GeneratorConfig(**{**run.model_dump(), **update})
 
 

@@ -39,6 +39,8 @@ class Generated:
     map; ``describe``: attrs recorded beside the generator's (e.g. the beam FWHM)."""
 
     def __init__(self, generator, sims, observed: tuple[object, int] | None = None, describe: dict | None = None):
+        if observed is not None:
+            _check_like(observed[0], generator)
         self.generator = generator
         self.nside = int(generator.nside)
         self.sims = store.sim_ids(sims)
@@ -56,6 +58,17 @@ class Generated:
             return None
         gen, sim = self._observed
         return gen.draw(sim), {**gen.attrs(), "observed_sim": int(sim)}
+
+
+def _check_like(observed, sims) -> None:
+    """ValueError unless the observed map's generator draws maps of the simulations' field
+    (T, E or B) and fields (with or without second derivatives) at their Nside."""
+    mine, theirs = observed.attrs(), sims.attrs()
+    for key in ("nside", "field", "fields"):
+        if key in mine and key in theirs and mine[key] != theirs[key]:
+            raise ValueError(f"the observed map's generator draws {key} {mine.get(key)}, the simulations' "
+                             f"{theirs.get(key)}: the observed map must be made like the simulations "
+                             "(simulate.observed.params)")
 
 
 class MapStore:

@@ -4,6 +4,7 @@ measurements; V2 asked of maps without second derivatives is refused, naming the
 import numpy as np
 import pytest
 import xarray as xr
+import yaml
 
 from ensemble import beams, masks, pipeline, spectra, statistics, store, theory
 from ensemble.compute import Executor
@@ -70,3 +71,38 @@ def test_v2_of_maps_without_second_derivatives_is_refused(tmp_path):
         pipeline.measure(MapStore(tmp_path / "maps.zarr"), tmp_path / "results.zarr", spec)
     with pytest.raises(ValueError, match=r"the ensemble Generated: its maps hold the fields"):
         pipeline.measure(Generated(gen, range(2)), tmp_path / "results.zarr", spec)
+
+
+def test_the_observed_map_is_made_like_the_simulations(tmp_path, capsys):
+    """An observed map whose params do not say otherwise takes the run's field, derivatives and
+    precision: with second derivatives its map store opens and measures V2 (the observed map
+    had 3 fields beside 6, and xarray could not open the store); an observed map that does say
+    otherwise is refused before anything is written."""
+    from ensemble import cli
+
+    cfg = {"generator": {"kind": "gaussian-si", "nside": NSIDE, "fwhm_arcmin": 90.0, "root_seed": 4,
+                         "params": {"second_derivatives": True}},
+           "simulate": {"store": str(tmp_path / "maps.zarr"), "sims": {"start": 0, "stop": 6}, "chunk_size": 4,
+                        "observed": {"kind": "planted", "root_seed": 1, "params": {"strength": 1.0}}},
+           "measure": {"results": str(tmp_path / "results.zarr"), "group": "v", "statistics": ["alpha", "V2"],
+                       "thresholds": {"start": -1.5, "stop": 1.5, "num": 7}, "directions_nside": None,
+                       "mask": {"kind": "galactic-cut", "latitude_deg": 20.0}},
+           "compute": {"num_threads": 2}}
+    path = tmp_path / "run.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    assert cli.main(["simulate", str(path), "--quiet"]) == 0
+    maps = xr.open_zarr(tmp_path / "maps.zarr", consolidated=False)
+    assert maps.observed.shape == (len(ALL_FIELDS), 12 * NSIDE**2)
+    assert cli.main(["measure", str(path), "--quiet"]) == 0
+    assert np.isfinite(store.open_dataset(tmp_path / "results.zarr", "v/observed").V2.values).all()
+
+    cfg["simulate"] = {**cfg["simulate"], "store": str(tmp_path / "other.zarr"),
+                       "observed": {"kind": "planted", "params": {"strength": 1.0, "second_derivatives": False}}}
+    path.write_text(yaml.safe_dump(cfg))
+    with pytest.raises(ValueError, match=r"the observed map's generator draws fields \['u', 'u_theta', 'u_phi'\], "
+                                         r"the simulations' \['u', .*'u_theta_phi'\]"):
+        Generated(spectra.gaussian_si(nside=NSIDE, second_derivatives=True), range(2),
+                  observed=(spectra.planted(nside=NSIDE), 0))
+    assert cli.main(["simulate", str(path), "--quiet"]) == 2
+    assert "the observed map's generator draws fields" in capsys.readouterr().err
+    assert not (tmp_path / "other.zarr").exists()
