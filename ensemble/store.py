@@ -30,6 +30,7 @@ from __future__ import annotations
 import os
 import shutil
 import socket
+import time
 import uuid
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -69,6 +70,23 @@ def _holder(lock: Path) -> str:
     return f"pid {pid} on host {host} since {since}"
 
 
+EXITING_WAIT = 10.0
+"""Seconds a writer waits for a lock holder of this host that was killed and is still exiting
+(a zombie, not yet reaped: it writes nothing more, but its pid still looks alive)."""
+
+
+def _exiting(lock: Path) -> bool:
+    """True if the lock's marker names a process of this host that has exited but is not yet
+    reaped."""
+    import psutil
+
+    try:
+        pid, host = lock.read_text().splitlines()[:2]
+        return host == socket.gethostname() and psutil.Process(int(pid)).status() == psutil.STATUS_ZOMBIE
+    except (OSError, ValueError, psutil.Error):
+        return False
+
+
 def _check_kind(path: Path, kind: str | None) -> None:
     """ValueError if ``path`` is a file, a folder that is not a zarr store, or a store of the
     other kind (``kind``: "map", "result" or None for any)."""
@@ -91,7 +109,8 @@ def _check_kind(path: Path, kind: str | None) -> None:
 @contextmanager
 def writing(path, kind: str | None = None) -> Iterator[None]:
     """Hold the store's write lock for the enclosed block; :class:`StoreLocked` at once if
-    another live process holds it (a lock of a dead process on this host is taken over).
+    another live process holds it (a lock of a dead process on this host is taken over, once
+    it is reaped if it is still exiting: :data:`EXITING_WAIT`).
     kind: "map" or "result", checked against what is at ``path``. A file-system error that
     names no file is raised again naming the store."""
     from filelock import SoftFileLock, Timeout
@@ -100,11 +119,17 @@ def writing(path, kind: str | None = None) -> Iterator[None]:
     _check_kind(path, kind)
     lock_file = lock_path(path)
     lock = SoftFileLock(lock_file, timeout=0)
-    try:
-        lock.acquire()
-    except Timeout:
-        raise StoreLocked(f"store {path} is being written by {_holder(lock_file)} ({socket.gethostname()} is this "
-                          f"host); wait, or remove the lock {lock_file} if that process is gone") from None
+    deadline = time.monotonic() + EXITING_WAIT
+    while True:  # a killed holder still exiting is waited for; its lock is then stale, and taken over
+        try:
+            lock.acquire()
+            break
+        except Timeout:
+            if not (_exiting(lock_file) and time.monotonic() < deadline):
+                raise StoreLocked(f"store {path} is being written by {_holder(lock_file)} ({socket.gethostname()} "
+                                  f"is this host); wait, or remove the lock {lock_file} if that process is gone"
+                                  ) from None
+            time.sleep(0.1)
     try:
         _remove_temporaries(path)
         yield

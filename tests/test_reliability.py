@@ -7,9 +7,11 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
+import psutil
 import pytest
 import yaml
 import zarr
@@ -116,6 +118,26 @@ def test_stale_lock_of_a_killed_writer_is_taken_over(tmp_path, reference):
     assert store.lock_path(folder / "maps.zarr").exists()  # left behind by the killed process
     assert cli.main(["simulate", str(config), "--quiet"]) == 0
     assert_complete_and_equal(folder, (None, reference[1], {}))
+
+
+def test_lock_of_a_killed_writer_not_yet_reaped_is_waited_for(tmp_path):
+    """A killed writer is a zombie until its parent reaps it, and its pid still answers: the
+    next writer waits for it (it writes nothing more) instead of refusing."""
+    path = tmp_path / "maps.zarr"
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import os, sys; from ensemble import store\n"
+        "with store.writing(sys.argv[1]):\n    print('held', flush=True); os.kill(os.getpid(), 9)\n"),
+        str(path)], stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    while psutil.Process(holder.pid).status() != psutil.STATUS_ZOMBIE:
+        time.sleep(0.01)
+    reaper = threading.Timer(1.0, holder.wait)
+    reaper.start()
+    start = time.monotonic()
+    with store.writing(path):
+        waited = time.monotonic() - start
+    reaper.join()
+    assert 0.9 < waited < store.EXITING_WAIT
 
 
 def test_kills_swept_over_the_creation_of_a_group(tmp_path, reference):
