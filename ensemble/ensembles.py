@@ -80,6 +80,9 @@ class MapStore:
 
     def __init__(self, path, sims=None):
         self.path = Path(path)
+        if self.path.is_file():
+            raise ValueError(f"map store {self.path}: is a file, not a map store (a folder made by `ensemble "
+                             "simulate` or `ensemble ingest`)")
         if not (self.path / "zarr.json").exists():
             raise FileNotFoundError(f"map store {self.path}: not found (run `ensemble simulate` or `ensemble ingest` first)")
         group = zarr.open_group(self.path, mode="r")

@@ -220,3 +220,11 @@ def test_generator_attrs_record_every_parameter():
         generators.build_generator("planted", nside=NSIDE, strenght=0.5)
     with pytest.raises(ValueError, match="unknown generator kind 'nope'"):
         generators.build_generator("nope", nside=NSIDE)
+
+
+def test_a_map_store_path_that_is_a_file_or_missing_is_named(tmp_path):
+    (tmp_path / "maps.zarr").write_text("not a store")
+    with pytest.raises(ValueError, match=rf"map store {tmp_path / 'maps.zarr'}: is a file, not a map store"):
+        MapStore(tmp_path / "maps.zarr")
+    with pytest.raises(FileNotFoundError, match=rf"map store {tmp_path / 'none.zarr'}: not found"):
+        MapStore(tmp_path / "none.zarr")
