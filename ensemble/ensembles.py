@@ -66,8 +66,8 @@ def _check_like(observed, sims) -> None:
     mine, theirs = observed.attrs(), sims.attrs()
     for key in ("nside", "field", "fields"):
         if key in mine and key in theirs and mine[key] != theirs[key]:
-            raise ValueError(f"the observed map's generator draws {key} {mine.get(key)}, the simulations' "
-                             f"{theirs.get(key)}: the observed map must be made like the simulations "
+            raise ValueError(f"the observed map's generator draws {key} {mine[key]}, the simulations' "
+                             f"{theirs[key]}: the observed map must be made like the simulations "
                              "(simulate.observed.params)")
 
 

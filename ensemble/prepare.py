@@ -32,8 +32,8 @@ from .beams import gaussian_beam
 from .conventions import ALL_FIELDS, FIELDS, SKY_FIELDS
 from .validation import check_finite, check_nside
 
-__all__ = ["PreparationConfig", "transfer", "e_transfer", "analyse_spin", "field_alm", "analyse", "analyse_e",
-           "prepare_alm", "prepare_map", "prepare_e"]
+__all__ = ["PreparationConfig", "transfer", "e_transfer", "analyse_spin", "field_spin", "field_alm", "analyse",
+           "analyse_e", "prepare_alm", "prepare_map", "prepare_e"]
 
 
 @dataclass(frozen=True)
@@ -65,8 +65,8 @@ class PreparationConfig:
 
     @property
     def spin(self) -> int:
-        """The spin of the analysis: 0 for T, 2 for E and B."""
-        return 0 if self.field == "T" else 2
+        """The spin of the analysis of :attr:`field` (:func:`field_spin`)."""
+        return field_spin(self.field)
 
     @property
     def fields(self) -> tuple[str, ...]:
@@ -140,6 +140,11 @@ def analyse_spin(i, q, u, spin: int, lmax: int, niter: int = 3, nthreads: int = 
     return sphere.map2alm(qu, lmax, spin=2, niter=niter, nthreads=nthreads)
 
 
+def field_spin(field: str) -> int:
+    """The spin of the analysis that gives ``field``: 0 for T (from I), 2 for E and B (from Q, U)."""
+    return 0 if field == "T" else 2
+
+
 def field_alm(alms: np.ndarray, field: str) -> np.ndarray:
     """The a_lm of ``field`` (T, E or B) in the :func:`analyse_spin` of its spin."""
     return alms if field == "T" else alms[0 if field == "E" else 1]
@@ -148,7 +153,7 @@ def field_alm(alms: np.ndarray, field: str) -> np.ndarray:
 def analyse(i, q, u, field: str, lmax: int, niter: int = 3, nthreads: int = 1) -> np.ndarray:
     """a_lm ``(nalm,)`` of ``field`` from full-sky RING maps ``(npix,)``: T from I (spin 0), E or
     B from Q, U (spin 2); ``niter`` iterations. The maps a field does not use may be None."""
-    return field_alm(analyse_spin(i, q, u, 0 if field == "T" else 2, lmax, niter, nthreads), field)
+    return field_alm(analyse_spin(i, q, u, field_spin(field), lmax, niter, nthreads), field)
 
 
 def analyse_e(q: np.ndarray, u: np.ndarray, lmax: int, niter: int = 3, nthreads: int = 1) -> np.ndarray:

@@ -60,10 +60,16 @@ def lock_path(path) -> Path:
     return path.with_name(path.name + ".lock")
 
 
+def _marker(lock: Path) -> tuple[str, str]:
+    """``(pid, host)`` of a lock file's marker ("?" for what it lacks); OSError if unreadable."""
+    pid, host = (lock.read_text().splitlines() + ["?", "?"])[:2]
+    return pid, host
+
+
 def _holder(lock: Path) -> str:
     """``pid P on host H since T`` from a lock file's marker (as far as it can be read)."""
     try:
-        pid, host = (lock.read_text().splitlines() + ["?", "?"])[:2]
+        pid, host = _marker(lock)
         since = datetime.fromtimestamp(lock.stat().st_mtime, timezone.utc).isoformat(timespec="seconds")
     except OSError:
         return "another process"
@@ -81,7 +87,7 @@ def _exiting(lock: Path) -> bool:
     import psutil
 
     try:
-        pid, host = lock.read_text().splitlines()[:2]
+        pid, host = _marker(lock)
         return host == socket.gethostname() and psutil.Process(int(pid)).status() == psutil.STATUS_ZOMBIE
     except (OSError, ValueError, psutil.Error):
         return False
