@@ -107,24 +107,38 @@ def _thresholds_below(x, nu, guess):
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
-def _add_to_bin(sums, i, a, b, c):
-    """Add one pixel's W1 terms (a, b, c) and a count of 1 to row i of ``sums (nbin, 4)``."""
-    sums[i, 0] += a
-    sums[i, 1] += b
-    sums[i, 2] += c
-    sums[i, 3] += 1.0
+def _add_pixel(sums, p, i, a, b, c, k, q, u, transported, curved):
+    """Add one pixel's W1 terms (a, b, c) and a count of 1 to row i of patch p of ``sums
+    (npatch, nbin, 8)`` (columns 0-3) and, when asked, its transported traceless part (q, u;
+    columns 4-5) and κ|∇u| (column 6)."""
+    sums[p, i, 0] += a
+    sums[p, i, 1] += b
+    sums[p, i, 2] += c
+    sums[p, i, 3] += 1.0
+    if transported:
+        sums[p, i, 4] += q
+        sums[p, i, 5] += u
+    if curved:
+        sums[p, i, 6] += k
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
-def _add_to_patch(lsums, p, i, a, b, c, q, u):
-    """Add one pixel's W1 terms (a, b, c), a count of 1 and its transported traceless part
-    (q, u) to row i of patch p of ``lsums (npatch, nbin, 8)`` (columns 0-5)."""
-    lsums[p, i, 0] += a
-    lsums[p, i, 1] += b
-    lsums[p, i, 2] += c
-    lsums[p, i, 3] += 1.0
-    lsums[p, i, 4] += q
-    lsums[p, i, 5] += u
+def _above(below, above):
+    """above[i] = Σ_{k > i} below[k]: the pixels with at least i + 1 thresholds ≤ x, for
+    ``below (nnu + 1,)`` and ``above (nnu,)``."""
+    n = 0
+    for i in range(above.size - 1, -1, -1):
+        n += below[i + 1]
+        above[i] = n
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _column_total(values, c):
+    """Σ values[:, c] in order."""
+    total = 0.0
+    for p in range(values.shape[0]):
+        total += values[p, c]
+    return total
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
@@ -205,19 +219,17 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
     guess = np.empty(BLOCK, np.int64)
     d = np.zeros((6, BLOCK))  # D terms: partial sums per block position, or (local) the block's own terms
     dxx, dyy, dzz, dxy, dxz, dyz = d[0], d[1], d[2], d[3], d[4], d[5]
-    sums = np.zeros((nnu + 1, 4))  # per bin: the three W1 sums and the pixel count; the
-    #                                last row takes pixels in no bin
-    ksum = np.zeros(nnu + 1)  # per bin: Σ κ|∇u| (last row: pixels in no bin)
-    below = np.zeros(nnu + 1, np.int64)  # below[k]: pixels with exactly k thresholds ≤ x
+    npatch = 1 if local is None else local[2].shape[0]
+    # per patch (one without local) and bin: the three W1 sums, the pixel count, the transported
+    # traceless part (local) and Σ κ|∇u|, in rows of one 64-byte line; the last row of each patch
+    # takes pixels in no bin. below[p, k]: pixels with exactly k thresholds ≤ x
+    sums = np.zeros((npatch, nnu + 1, 8))
+    below = np.zeros((npatch, nnu + 1), np.int64)
+    p, q, uq = 0, 0.0, 0.0
+    transported, curved = local is not None, curvature is not None
     if local is not None:
         patch_of, rotation = local[0], local[1]
-        npatch = local[2].shape[0]
-        # per patch: as sums, the transported traceless part and Σ κ|∇u| (column 6), in rows of
-        # one 64-byte line (3% faster than 7 columns)
-        lsums = np.zeros((npatch, nnu + 1, 8))
-        lbelow = np.zeros((npatch, nnu + 1), np.int64)
         ld = np.zeros((npatch, 6))
-        dsum = np.zeros(6)  # the global D sums: Σ of the patches' (d then holds a block's terms)
     cos_phi, sin_phi = azimuth[0], azimuth[1]
     nbad = 0
     k = 0  # index of the block's first pixel among the unmasked ones
@@ -285,89 +297,57 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
                 if x - padded[i] >= half and x - padded[i + 1] < half and x - padded[i + 2] < -half:
                     # the guess is right and x lies in bin i or in none (the spare last row)
                     row = i if x - padded[i + 1] >= -half else nnu
-                    if local is None:
-                        _add_to_bin(sums, row, ta[j], tb[j], tc[j])
-                        if curvature is not None:
-                            ksum[row] += tk[j]
-                    else:
-                        _add_to_patch(lsums, p, row, ta[j], tb[j], tc[j], q, uq)
-                        if curvature is not None:
-                            lsums[p, row, 6] += tk[j]
+                    _add_pixel(sums, p, row, ta[j], tb[j], tc[j], tk[j] if curved else 0.0, q, uq, transported, curved)
                     if above is not None:
                         # ν_(i-1) < x < ν_(i+1): i or i + 1 thresholds are ≤ x
                         if values[j] == x:
-                            if local is None:
-                                below[i + 1 if x >= padded[i + 1] else i] += 1
-                            else:
-                                lbelow[p, i + 1 if x >= padded[i + 1] else i] += 1
+                            below[p, i + 1 if x >= padded[i + 1] else i] += 1
                         else:
-                            if local is None:
-                                below[_thresholds_below(values[j], nu, i)] += 1
-                            else:
-                                lbelow[p, _thresholds_below(values[j], nu, i)] += 1
+                            below[p, _thresholds_below(values[j], nu, i)] += 1
                     continue
                 if above is not None:
-                    if local is None:
-                        below[_thresholds_below(values[j], nu, i)] += 1
-                    else:
-                        lbelow[p, _thresholds_below(values[j], nu, i)] += 1
+                    below[p, _thresholds_below(values[j], nu, i)] += 1
                 i = _first_bin(x, nu, half, i)
                 while i < nnu and x - nu[i] >= -half:
-                    if local is None:
-                        _add_to_bin(sums, i, ta[j], tb[j], tc[j])
-                        if curvature is not None:
-                            ksum[i] += tk[j]
-                    else:
-                        _add_to_patch(lsums, p, i, ta[j], tb[j], tc[j], q, uq)
-                        if curvature is not None:
-                            lsums[p, i, 6] += tk[j]
+                    _add_pixel(sums, p, i, ta[j], tb[j], tc[j], tk[j] if curved else 0.0, q, uq, transported, curved)
                     i += 1
             if local is not None:  # D per patch: consecutive pixels mostly share one
                 _add_d(ld, pb, d, m)
-    if local is not None:  # the global sums are the patches' sums
+    norm = domega / (16.0 * np.pi * dnu) * inv_std
+    knorm = domega / dnu * inv_std
+    if local is not None:  # per patch; the global sums are the patches' sums
         ltensor, lqu, lcounts, ldtensor, labove, lcurvature = local[2], local[3], local[4], local[5], local[6], local[7]
-        lnorm = domega / (16.0 * np.pi * dnu) * inv_std
         for p in range(npatch):
             for i in range(nnu):
                 for c in range(3):
-                    ltensor[p, i, c] = lnorm * lsums[p, i, c]
-                    sums[i, c] += lsums[p, i, c]
-                lqu[p, i, 0] = lnorm * lsums[p, i, 4]
-                lqu[p, i, 1] = lnorm * lsums[p, i, 5]
-                lcounts[p, i] = int(lsums[p, i, 3])
-                sums[i, 3] += lsums[p, i, 3]
+                    ltensor[p, i, c] = norm * sums[p, i, c]
+                lqu[p, i, 0] = norm * sums[p, i, 4]
+                lqu[p, i, 1] = norm * sums[p, i, 5]
+                lcounts[p, i] = int(sums[p, i, 3])
             for c in range(6):
                 ldtensor[p, c] = ld[p, c] * inv_std * inv_std
-                dsum[c] += ld[p, c]
             if above is not None:
-                n = 0
-                for i in range(nnu - 1, -1, -1):
-                    n += lbelow[p, i + 1]
-                    labove[p, i] = n
-                for i in range(nnu + 1):
-                    below[i] += lbelow[p, i]
+                _above(below[p], labove[p])
             if curvature is not None:
                 for i in range(nnu):
-                    lcurvature[p, i] = domega / dnu * inv_std * lsums[p, i, 6]
-                    ksum[i] += lsums[p, i, 6]
-    norm = domega / (16.0 * np.pi * dnu) * inv_std
+                    lcurvature[p, i] = knorm * sums[p, i, 6]
+        for p in range(1, npatch):
+            for i in range(nnu + 1):
+                for c in (0, 1, 2, 3, 6):
+                    sums[0, i, c] += sums[p, i, c]
+                below[0, i] += below[p, i]
     for i in range(nnu):
         for c in range(3):
-            tensor[i, c] = norm * sums[i, c]
-        counts[i] = int(sums[i, 3])
+            tensor[i, c] = norm * sums[0, i, c]
+        counts[i] = int(sums[0, i, 3])
     for c in range(6):
-        if local is None:
-            dtensor[c] = _total(d[c]) * inv_std * inv_std
-        else:
-            dtensor[c] = dsum[c] * inv_std * inv_std
+        total = _total(d[c]) if local is None else _column_total(ld, c)
+        dtensor[c] = total * inv_std * inv_std
     if above is not None:
-        n = 0
-        for i in range(nnu - 1, -1, -1):
-            n += below[i + 1]
-            above[i] = n
+        _above(below[0], above)
     if curvature is not None:
         for i in range(nnu):
-            curvature[i] = domega / dnu * inv_std * ksum[i]
+            curvature[i] = knorm * sums[0, i, 6]
     return mean, std, nbad
 
 
