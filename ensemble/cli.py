@@ -42,12 +42,12 @@ def _run_config(cfg, args, until: str | None = None, only: str | None = None) ->
 
     steps = pipeline.steps_selected(until, only)
     resolved, text = runs.resolved_path(cfg), dump_config(cfg)
-    if not resolved.exists() or resolved.read_text() != text:
-        resolved.parent.mkdir(parents=True, exist_ok=True)
-        resolved.write_text(text)
     with _executor(cfg, args) as executor:
         for task, what in pipeline.run(runs.tasks(cfg, executor), until=until, only=only):
             print(f"{task.step:<9} {task.target}: {what}", flush=True)
+    if not resolved.exists() or resolved.read_text() != text:  # the settings of the steps that ran
+        resolved.parent.mkdir(parents=True, exist_ok=True)
+        resolved.write_text(text)
     if cfg.measure is not None and "report" in steps:
         print(_headline(runs.report_dir(cfg)))
     print(f"resolved config: {resolved}")
@@ -76,6 +76,8 @@ def _demo(args) -> int:
     from .config import load_config
 
     folder = Path(args.folder)
+    if folder.exists() and not folder.is_dir():
+        raise ValueError(f"demo folder {folder}: is a file; give a folder (new or existing)")
     folder.mkdir(parents=True, exist_ok=True)
     embedded = files("ensemble.data") / "demo.yaml"
     (folder / "demo.yaml").write_text(embedded.read_text())
@@ -157,11 +159,15 @@ def _results_target(args):
 
 def _infer_options(args, cfg) -> dict:
     from .config import InferConfig
+    from .runs import measured_ids
 
+    if args.nu_range and not args.nu_range[0] <= args.nu_range[1]:
+        raise ValueError(f"--nu-range {args.nu_range[0]:g} {args.nu_range[1]:g}: expected LOW <= HIGH")
     base = (cfg.infer if cfg else InferConfig()).model_dump()
     given = {"estimator": args.estimator, "limits": args.limits,
              "nu_range": tuple(args.nu_range) if args.nu_range else None}
-    return InferConfig(**{**base, **{k: v for k, v in given.items() if v is not None}}).model_dump()
+    options = InferConfig(**{**base, **{k: v for k, v in given.items() if v is not None}}).model_dump()
+    return {**options, "sims": measured_ids(cfg) if cfg else None}
 
 
 def _infer(args) -> int:
@@ -193,13 +199,16 @@ def _report(args) -> int:
         footprint = None if args.galactic_cut is None else masks.Footprint(
             masks.galactic_cut(nside, args.galactic_cut), name=f"|b|>{args.galactic_cut:g}")
         maps = args.maps
+    if args.maps is not None and not Path(args.maps).exists():
+        raise ValueError(f"--maps {args.maps}: no such map store")
     maps = Path(maps) if maps is not None and Path(maps).exists() else None
     out = Path(args.out or (runs.report_dir(cfg) if cfg else Path(results).with_name(f"{Path(results).stem}-report")
                             / group))
     noise = cfg.measure.noise_store if cfg is not None else None
     noise = noise if noise is not None and cfg.measure.noise_group in query.groups(results) else None
     written = pipeline.report(results, group, out, maps=maps, footprint=footprint,
-                              spectra_sims=args.spectra_sims or rep.spectra_sims, apodization_deg=rep.apodization_deg,
+                              spectra_sims=rep.spectra_sims if args.spectra_sims is None else args.spectra_sims,
+                              apodization_deg=rep.apodization_deg,
                               alpha_nu=rep.alpha_nu, reinfer=args.reinfer, infer_options=_infer_options(args, cfg),
                               config=runs.recorded(cfg, "generator", "measure", "infer") if cfg else None,
                               noise=noise, noise_group=cfg.measure.noise_group if noise is not None else None,
@@ -238,7 +247,13 @@ def _generators(args) -> int:
 
 def _lookalikes(args) -> int:
     from .lookalike import write_lookalikes
+    from .planck import PlanckSource
+    from .sources import available_sources
 
+    known = {c.pipeline for c in available_sources().values() if issubclass(c, PlanckSource) and c.pipeline}
+    if not set(args.pipelines) <= known:
+        raise ValueError(f"--pipelines: unknown {sorted(set(args.pipelines) - known)}; the sources' pipelines are "
+                         f"{sorted(known)}")
     written = write_lookalikes(args.outdir, nside=args.nside, nsims=args.nsims, seed=args.seed,
                                pipelines=tuple(args.pipelines), missing_cmb=tuple(args.missing_cmb))
     print(f"{args.outdir}: " + ", ".join(f"{len(paths)} {kind}" for kind, paths in written.items())

@@ -6,8 +6,8 @@ and ``compute``. Validation checks each value and names the key's path; what the
 (generators, footprints, ensembles) is made by :mod:`ensemble.runs`. This module imports no
 numerical module. See ``configs/*.yaml``.
 
-Strings may name environment variables, ``${NAME}`` or ``${NAME:-default}`` (an unset one
-without a default is an error naming the key); relative paths are taken from the current
+Strings may name environment variables, ``${NAME}`` or ``${NAME:-default}`` (an unset or
+empty one without a default is an error naming the key); relative paths are taken from the current
 directory, or from ``base`` (:func:`load_config`). :func:`json_schema` is the schema for editors.
 """
 
@@ -21,9 +21,9 @@ from pathlib import Path
 from typing import Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .conventions import GROUP_NAME
+from .conventions import GROUP_NAME, check_group_name
 
 
 class _Model(BaseModel):
@@ -193,6 +193,12 @@ class MeasureConfig(_Model):
     noise_store: Path | None = Field(None, description="a noise-only map store, measured with the same settings "
                                                        "into group <group>-noise (its D against the data's)")
 
+    @field_validator("group")
+    @classmethod
+    def _group(cls, group: str) -> str:
+        check_group_name(group)
+        return group
+
     @property
     def noise_group(self) -> str:
         return f"{self.group}-noise"
@@ -328,6 +334,11 @@ class IngestConfig(_Model):
     def _check(self):
         if not self.stores:
             raise ValueError("stores: give at least one kind with its path")
+        paths = [Path(p).resolve() for p in self.stores.values()]
+        shared = sorted({str(p) for p in paths if paths.count(p) > 1})
+        if shared:
+            raise ValueError(f"stores: each kind needs a store of its own; {', '.join(shared)} is given to "
+                             f"{[k for k, p in self.stores.items() if str(Path(p).resolve()) in shared]}")
         if isinstance(self.sims, list) and len(set(self.sims)) != len(self.sims):
             raise ValueError(f"sims: ids must be unique, got {self.sims}")
         return self
@@ -374,9 +385,10 @@ def _expand(value, where: str):
 
     def substitute(match):
         name, default = match.groups()
-        if name not in os.environ and default is None:
-            raise ValueError(f"  {where}: environment variable {name} is not set")
-        return os.environ.get(name, default)
+        if not os.environ.get(name) and default is None:
+            state = "empty" if name in os.environ else "not set"
+            raise ValueError(f"  {where}: environment variable {name} is {state}")
+        return os.environ.get(name) or default
 
     return _VARIABLE.sub(substitute, value)
 
@@ -416,8 +428,12 @@ def load_config(path: str | Path, base: str | Path | None = None) -> RunConfig:
     path = Path(path)
     try:
         data = yaml.safe_load(path.read_text()) or {}
-    except (OSError, yaml.YAMLError) as exc:
+    except OSError as exc:
         raise ValueError(f"config {path}: cannot read ({exc})") from exc
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise ValueError(f"config {path}: not valid YAML{where}: {getattr(exc, 'problem', None) or exc}") from None
     return parse_config(data, str(path), base)
 
 

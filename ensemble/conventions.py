@@ -26,8 +26,24 @@ PIXEL_DIM = "cell_ids"
 UNSEEN = -1.6375e30
 """HEALPix's value of a missing pixel (Planck's ``BAD_DATA``)."""
 
-GROUP_NAME = r"[A-Za-z0-9_+-][A-Za-z0-9_.+-]*"
-"""A result group's name: letters, digits and ``_ . + -``, not starting with a dot."""
+GROUP_NAME = r"[A-Za-z0-9_+-][A-Za-z0-9_.+-]{0,99}"
+"""A result group's name: up to 100 letters, digits and ``_ . + -``, not starting with a dot
+(and none of :data:`RESERVED_GROUPS`)."""
+
+RESERVED_GROUPS = ("maps", "observed", "sim", "complete", "field", "cell_ids", "zarr.json")
+"""Names a result group cannot take: what a map store or a zarr group holds at its root."""
+
+
+def check_group_name(group: str) -> None:
+    """ValueError unless ``group`` is a plain name (:data:`GROUP_NAME`) that is not reserved."""
+    import re
+
+    if not re.fullmatch(GROUP_NAME, group):
+        raise ValueError(f"group {group!r}: expected a plain name (up to 100 letters, digits, _ . + -, not starting "
+                         "with a dot)")
+    if group in RESERVED_GROUPS:
+        raise ValueError(f"group {group!r}: a reserved name (what a store holds at its root: "
+                         f"{', '.join(RESERVED_GROUPS)}); choose another")
 
 PROVENANCE_KEYS = ("software", "command", "created", "config_hash")
 """Attributes that say how and when something was made, not what it holds: never compared."""

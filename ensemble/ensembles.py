@@ -94,8 +94,12 @@ class MapStore:
         failed = {int(k) for k in self._attrs.get("failed_sims", {})}
         missing = ids[~complete & ~np.isin(ids, list(failed))]
         if missing.size:
+            holder = store.lock_holder(self.path)
+            advice = ("rerun the command that builds it to complete it" if holder is None else
+                      f"it is being written by {holder}: wait for that run to finish (if that process is gone, "
+                      "rerun the command that builds it)")
             raise ValueError(f"map store {self.path}: {missing.size} sims are not written (first: "
-                             f"{missing[:5].tolist()}); rerun the command that builds it to complete it")
+                             f"{missing[:5].tolist()}); {advice}")
         self.positions = np.flatnonzero(complete)
         self.sims = ids[self.positions]
         if sims is not None:  # a subset, in the store's order

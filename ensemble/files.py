@@ -18,23 +18,35 @@ from typing import ClassVar
 import numpy as np
 
 from . import sphere
-from .healpix_fits import read_healpix, unit_factor
-from .planck import (KINDS, Q_NAMES, U_NAMES, StokesMaps, _gaussian, _gaussian_name, _polcconv, kind_parts,
+from .beams import check_beam, check_fwhm
+from .healpix_fits import healpix_nside, open_fits, read_healpix, unit_factor
+from .planck import (KINDS, Q_NAMES, U_NAMES, StokesMaps, _gaussian, _gaussian_name, _polcconv, absolute, kind_parts,
                      sum_simulation)
 from .sources import Source
 
 ORDERINGS = ("auto", "RING", "NESTED")
+FITS_SUFFIXES = (".fits", ".fit", ".fz", ".fits.gz")
 
 
-def pattern_ids(directory: Path, pattern: str) -> dict[int, Path]:
-    """``{k: path}`` of the files in ``directory`` matching ``pattern`` (one field ``{k...}``)."""
-    regex, glob = "", ""
+def _pattern_regex(pattern: str) -> tuple[str, str]:
+    """``(regex, glob)`` of a simulation file pattern; ValueError unless it has exactly one
+    field, ``{k}`` (e.g. ``{k:05d}``)."""
+    regex, glob, fields = "", "", 0
     for literal, name, _, _ in string.Formatter().parse(pattern):
         regex, glob = regex + re.escape(literal), glob + literal
         if name is not None:
             if name != "k":
                 raise ValueError(f"pattern {pattern!r}: the only field is {{k}} (e.g. {{k:05d}}), got {{{name}}}")
-            regex, glob = regex + r"(\d+)", glob + "*"
+            regex, glob, fields = regex + r"(\d+)", glob + "*", fields + 1
+    if fields != 1:
+        raise ValueError(f"pattern {pattern!r}: expected one field {{k}} (e.g. {{k:05d}}) for the simulation id, "
+                         f"got {fields}")
+    return regex, glob
+
+
+def pattern_ids(directory: Path, pattern: str) -> dict[int, Path]:
+    """``{k: path}`` of the files in ``directory`` matching ``pattern`` (one field ``{k...}``)."""
+    regex, glob = _pattern_regex(pattern)
     found = {}
     for path in (directory / Path(pattern).parent).glob(Path(glob).name):
         match = re.fullmatch(regex, str(path.relative_to(directory)))
@@ -52,8 +64,9 @@ class FilesSource(Source):
     ordering: ``auto`` (the header's ORDERING) or the true ordering when the header is wrong;
     units: ``auto`` (TUNITn) or the unit of the values (``K_CMB``, ``uK_CMB``, …); polcconv:
     ``auto`` (POLCCONV, COSMO if absent), ``COSMO`` or ``IAU``; beam: ``{fwhm_arcmin: x}``,
-    ``{file: beam.fits, column: POL_BEAM, hdu: 1}`` or ``{file: bl.txt, column: 0}`` (text,
-    one row per l from 0)."""
+    ``{file: beam.fits, column: POL_BEAM, hdu: 1}`` or ``{file: bl.txt, column: 1}`` (text,
+    one row per l from 0; ``column`` is needed if the file or HDU has more than one). The
+    configuration and the beam file are checked when the source is built."""
 
     name = "files"
     description = "any HEALPix Q/U files and simulation patterns, described in the config"
@@ -70,28 +83,43 @@ class FilesSource(Source):
         if ordering not in ORDERINGS or polcconv not in ("auto", "COSMO", "IAU"):
             raise ValueError(f"files source: ordering must be one of {ORDERINGS} and polcconv auto, COSMO or IAU "
                              f"(got {ordering!r}, {polcconv!r})")
-        if not (set(beam) == {"fwhm_arcmin"} or {"file"} <= set(beam) <= {"file", "column", "hdu"}):
+        keys = set(beam) if isinstance(beam, dict) else set()
+        if not (keys == {"fwhm_arcmin"} or {"file"} <= keys <= {"file", "column", "hdu"}):
             raise ValueError(f"files source: beam must be {{fwhm_arcmin: x}} or {{file, column, hdu}}, got {beam}")
-        self.data_dir = Path(data_dir)
-        self.observed_file = self.data_dir / observed
-        self.kind, self.hdu, self.columns = kind, hdu, list(columns)
+        for part in self.parts_read:
+            _pattern_regex(self.patterns[part])
+        columns = list(columns)
+        if not (len(columns) == 2 and (all(isinstance(c, str) for c in columns)
+                                       or all(_position(c) for c in columns))):
+            raise ValueError(f"files source: columns must be [Q, U], two names or two 0-based positions, got {columns}")
+        if not (hdu is None or _position(hdu)):
+            raise ValueError(f"files source: hdu must be a 0-based HDU index, got {hdu!r}")
+        if units != "auto":
+            unit_factor(units, "files source: units")
+        self.data_dir = absolute(data_dir)
+        self.observed_file = absolute(self.data_dir / observed)
+        self.kind, self.hdu, self.columns = kind, hdu, columns
         self.ordering, self.units, self.polcconv, self.beam_spec = ordering, units, polcconv, dict(beam)
         self.allow_unseen = allow_unseen
         self._files = None
+        if "fwhm_arcmin" in beam:
+            check_fwhm(beam["fwhm_arcmin"], "files source: beam")
+            self._file_beam = None
+        else:
+            self._file_beam = self._read_beam_file()
 
     def _wanted(self) -> list:
+        """Q, U as wanted by :func:`ensemble.healpix_fits.read_healpix`: the names Q, U stand for
+        the Planck names (else positions 1, 2); other names must be in the file."""
         names = {"Q": Q_NAMES, "U": U_NAMES}
-        return [((), c) if isinstance(c, int) else (names.get(c, (c,)), pos)
+        return [((), c) if isinstance(c, int) else (names[c], pos) if c in names else ((c.upper(),), None)
                 for c, pos in zip(self.columns, (1, 2))]
 
     def read(self, path: Path) -> StokesMaps:
         """Q, U of one file in μK, RING, COSMO, by the configured columns, ordering, units, convention."""
-        read = read_healpix(path, self._wanted(), hdu=self.hdu, convert_units=self.units == "auto",
+        read = read_healpix(path, self._wanted(), hdu=self.hdu, units=None if self.units == "auto" else self.units,
                             allow_unseen=self.allow_unseen, keywords=("POLCCONV",))
         maps, attrs = read.maps, read.attrs
-        if self.units != "auto":
-            maps *= unit_factor(self.units, f"{path} (units of the config)")
-            attrs["units_in"] = [self.units] * 2
         if self.ordering != "auto" and self.ordering != attrs["ordering_in"]:
             reorder = sphere.nest_to_ring if self.ordering == "NESTED" else sphere.ring_to_nest
             maps = np.stack([reorder(m) for m in maps])
@@ -105,21 +133,34 @@ class FilesSource(Source):
         spec = self.beam_spec
         if "fwhm_arcmin" in spec:
             return _gaussian_name(spec["fwhm_arcmin"])
-        return f"column {spec.get('column', 0)} of {self.data_dir / spec['file']}"
+        path = absolute(self.data_dir / spec["file"])
+        where = f"{path} HDU {spec.get('hdu', 1)}" if path.name.lower().endswith(FITS_SUFFIXES) else path
+        return f"column {spec.get('column', 0)} of {where}"
 
-    def _beam(self, nside: int) -> np.ndarray:
+    def _read_beam_file(self) -> np.ndarray:
+        """The b_l of the beam file (a FITS table or text, one row per l from 0), checked by
+        :func:`ensemble.beams.check_beam`; ValueError naming the file, HDU and column."""
         spec = self.beam_spec
-        if "fwhm_arcmin" in spec:
-            return _gaussian(spec["fwhm_arcmin"], nside)
-        path, column = self.data_dir / spec["file"], spec.get("column", 0)
-        if path.suffix.lower() in (".fits", ".fit", ".fz") or path.name.endswith(".fits.gz"):
-            from astropy.io import fits
+        path, hdu = absolute(self.data_dir / spec["file"]), spec.get("hdu", 1)
+        if not path.name.lower().endswith(FITS_SUFFIXES):
+            try:
+                rows = np.loadtxt(path, ndmin=2)
+            except ValueError as exc:
+                raise ValueError(f"{path}: not a text beam file of numbers ({exc})") from None
+            return check_beam(rows[:, _beam_column(spec, list(range(rows.shape[1])), path)], self._beam_name())
+        from astropy.io import fits
 
-            with fits.open(path) as hdul:
-                bl = np.array(hdul[spec.get("hdu", 1)].data.field(column), dtype=np.float64).ravel()
-        else:
-            bl = np.loadtxt(path, ndmin=2)[:, int(column)]
-        return bl
+        with open_fits(path, gzipped=True) as hdul:
+            if not (_position(hdu) and hdu < len(hdul) and isinstance(hdul[hdu], fits.BinTableHDU)):
+                raise ValueError(f"{path}: beam HDU {hdu!r} is not a table (the file has {len(hdul)} HDUs)")
+            column = _beam_column(spec, hdul[hdu].columns.names, f"{path} HDU {hdu}")
+            return check_beam(np.array(hdul[hdu].data.field(column), dtype=np.float64).ravel(), self._beam_name())
+
+    def _beam(self, nside: int | None = None) -> np.ndarray:
+        """The beam: the file's, or the Gaussian up to l = 4·``nside`` (default: the observed file's)."""
+        if self._file_beam is not None:
+            return self._file_beam
+        return _gaussian(self.beam_spec["fwhm_arcmin"], nside or healpix_nside(self.observed_file, self.hdu))
 
     def observed(self) -> StokesMaps:
         maps = self.read(self.observed_file)
@@ -150,7 +191,7 @@ class FilesSource(Source):
         return sum_simulation(parts)
 
     def simulation_beam(self) -> np.ndarray:
-        return self._beam(self.read(self.observed_file).nside)
+        return self._beam()
 
     def listing(self) -> dict:
         return {f"files_{p}_n": len(f) for p, f in self.files.items()}
@@ -160,3 +201,25 @@ class FilesSource(Source):
                 "patterns": [str(self.data_dir / self.patterns[p]) for p in self.parts_read], "hdu": self.hdu,
                 "columns": self.columns, "ordering": self.ordering, "units_in": self.units,
                 "polcconv": self.polcconv, "beam": self._beam_name(), "allow_unseen": self.allow_unseen}
+
+
+def _position(value) -> bool:
+    """Whether ``value`` is a 0-based index (an int ≥ 0, not a bool)."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _beam_column(spec: dict, names: list, where) -> int:
+    """The index of the beam ``column`` of ``spec`` (a name or a position) among ``names``; the
+    only column if it is not given. ValueError naming ``where`` otherwise."""
+    column = spec.get("column")
+    if column is None:
+        if len(names) == 1:
+            return 0
+        raise ValueError(f"{where}: {len(names)} columns and no beam column; give beam.column (0-based position"
+                         f"{' or name' if isinstance(names[0], str) else ''} of b_l)")
+    upper = [str(n).upper() for n in names]
+    if _position(column) and column < len(names):
+        return column
+    if isinstance(column, str) and column.upper() in upper and isinstance(names[0], str):
+        return upper.index(column.upper())
+    raise ValueError(f"{where}: no beam column {column!r} (columns: {names})")

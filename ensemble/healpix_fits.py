@@ -9,14 +9,18 @@ trusted and checked:
   in either order, and a map clearly smoother in the other order than in the header's is noted.
 * ``NSIDE`` (if present) must match the number of pixels; ``PIXTYPE`` must be ``'HEALPIX'`` and
   ``INDXSCHM`` ``'IMPLICIT'`` if present; ``FIRSTPIX``/``LASTPIX`` must span the full sky.
+* ``NSIDE``, ``FIRSTPIX``, ``LASTPIX`` must be integers.
 * ``TUNITn``: ``K_CMB`` (×1e6) or ``uK_CMB``/``μK``; anything else is an error; a missing unit
-  is an error unless the caller passes ``assume_units``.
+  is an error unless the caller passes ``assume_units`` (``units`` overrides TUNITn). A map
+  whose rms in K is outside :data:`RMS_RANGE_K` (empty, or in another unit than its label) or
+  that holds an absurd outlier is an error.
 * Columns are selected by name (case-insensitive); only when *none* of the wanted names is in
-  the table are they taken by position (recorded in ``attrs["columns"]``). A table that holds
-  some of the names but not all is an error.
+  the table are they taken by position (recorded in ``attrs["columns"]``), unless they are
+  wanted by name only. A table that holds some of the names but not all is an error, as is a
+  column that does not hold real numbers (strings, complex).
 * UNSEEN (|x| ≥ 1e30, which covers ``BAD_DATA``), NaN and inf pixels are an error that gives
   their count, unless ``allow_unseen``: then they are set to 0 and returned in ``bad``.
-* A file that cannot be parsed (truncated, not FITS, no HEALPix table) raises
+* A file that cannot be parsed (truncated, gzip-compressed, not FITS, no HEALPix table) raises
   :class:`FitsFormatError` naming the file and what was expected.
 
 Every assumption a reader makes (columns by position, an assumed unit, a doubtful ORDERING)
@@ -97,16 +101,28 @@ ABSURD_INPUT = 1e6
 """A map value farther than this many robust standard deviations (1.4826 × the MAD of a
 subsample) from the median is absurd: the file is corrupted."""
 
+RMS_RANGE_K = (1e-8, 0.1)
+"""The plausible rms of a Q or U map in K_CMB: Planck Q/U noise at Nside 2048 is tens of μK;
+look-alike noise (40 μK·arcmin) has 9e-8 K at Nside 8, 2e-8 K at Nside 2. A map outside (0:
+empty; ×1e±6: the wrong unit) is an error."""
+
+RMS_MAX_INTENSITY_K = 1.0
+"""The largest plausible rms of an intensity map in K_CMB: CMB T ~1e-4 K with mK foregrounds in
+the plane; the look-alike 353 GHz dust map has 0.15 K."""
+
 
 def _extremes(col: np.ndarray) -> tuple[float, float]:
     """The smallest and largest value of a column (NaN if it holds one), as float64."""
     return float(np.min(col)), float(np.max(col))
 
 
-def _check_plausible(col: np.ndarray, lo: float, hi: float, where: str) -> None:
-    """FitsFormatError if a column holds a value beyond :data:`ABSURD_INPUT` robust standard
-    deviations (the scale from 10⁵ pixels; the largest deviation is that of the extremes ``lo``,
-    ``hi`` of :func:`_extremes`, so the column is scanned again only to name the row)."""
+def _check_plausible(col: np.ndarray, lo: float, hi: float, unit: str, to_kelvin: float, rms_max: float,
+                     where: str) -> None:
+    """FitsFormatError if a column (in ``unit``, × ``to_kelvin`` in K) has an rms below
+    ``RMS_RANGE_K[0]`` or above ``rms_max``
+    or a value beyond :data:`ABSURD_INPUT` robust standard deviations (both from 10⁵ pixels; the
+    largest deviation is that of the extremes ``lo``, ``hi`` of :func:`_extremes`, so the column
+    is scanned again only to name the row)."""
     sample = np.asarray(col[:: max(1, col.size // 100_000)], dtype=np.float64)
     center = float(np.median(sample))
     scale = 1.4826 * float(np.median(np.abs(sample - center)))
@@ -114,27 +130,45 @@ def _check_plausible(col: np.ndarray, lo: float, hi: float, where: str) -> None:
         row, dev = max_deviation(col, center)
         raise FitsFormatError(f"{where}: absurd value {col[row]:.3g} at row {row} ({dev / scale:.2g} × the "
                               "column's robust std); a corrupted file?")
+    rms = float(np.sqrt(np.mean(sample**2))) * to_kelvin
+    if not RMS_RANGE_K[0] <= rms <= rms_max:
+        raise FitsFormatError(f"{where}: rms {rms:.3g} K (read as {unit}), expected {RMS_RANGE_K[0]:g}–"
+                              f"{rms_max:g} K: an empty map, or values in another unit?")
+
+
+GZIP_MAGIC = b"\x1f\x8b"
 
 
 @contextmanager
-def open_fits(path):
+def open_fits(path, gzipped: bool = False):
     """The HDU list of ``path`` (memory-mapped); truncated or unreadable files → FitsFormatError.
 
     A file shorter than its headers declare is truncated; this is checked from the HDUs' data
-    offsets and sizes, not from astropy's warnings, whose capture is not safe in threads."""
+    offsets and sizes (and a partial block after the last HDU, a truncated header), not from
+    astropy's warnings, whose capture is not safe in threads (its warnings of a truncated file
+    or header are silenced: the error says it). A gzip-compressed
+    file is an error (maps are read from the file's bytes) unless ``gzipped`` (small tables that
+    astropy decompresses, such as beams)."""
     from astropy.io import fits
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")
+    with open(path, "rb") as f:
+        compressed = f.read(2) == GZIP_MAGIC
+    if compressed and not gzipped:
+        raise FitsFormatError(f"{path}: gzip-compressed; decompress it (gunzip) first")
     try:
-        hdul = fits.open(path, memmap=True, lazy_load_hdus=False)
+        with warnings.catch_warnings():  # only adds filters: harmless if threads interleave
+            for message in ("File may have been truncated", "Error validating header"):
+                warnings.filterwarnings("ignore", message=message)
+            hdul = fits.open(path, memmap=not compressed, lazy_load_hdus=False)
     except Exception as exc:  # noqa: BLE001 - re-raised naming the file
         raise FitsFormatError(f"{path}: not a readable FITS file ({type(exc).__name__}: {exc})") from exc
     try:
         declared = max(h._data_offset + h._data_size for h in hdul)
         size = path.stat().st_size
-        if size < declared:
+        if not compressed and (size < declared or (size > declared and size % 2880)):
             raise FitsFormatError(f"{path}: truncated or corrupted FITS file ({size} bytes, its headers declare "
                                   f"{declared})")
         yield hdul
@@ -220,6 +254,18 @@ def _keyword(hdul, hdu: int, key: str):
     return None
 
 
+def _int_keyword(hdul, hdu: int, key: str, where: str) -> int | None:
+    """An integer header keyword (:func:`_keyword`; None if absent); FitsFormatError naming
+    ``where`` and the keyword if it is not an integer."""
+    value = _keyword(hdul, hdu, key)
+    if value is None:
+        return None
+    try:
+        return int(str(value).strip())
+    except ValueError:
+        raise FitsFormatError(f"{where}: keyword {key} = {value!r}, expected an integer") from None
+
+
 def _table_index(hdul, path, hdu) -> int:
     """Index of the HEALPix binary table: ``hdu`` if given, else the first with PIXTYPE/ORDERING."""
     from astropy.io import fits
@@ -248,7 +294,8 @@ class HealpixMaps:
 
 
 def _select_columns(names: list[str], wanted, where: str) -> tuple[list[int], str]:
-    """Column indices of ``wanted`` (a list of (accepted names, position)); see module doc."""
+    """Column indices of ``wanted`` (a list of (accepted names, position); position None: by
+    name only); see module doc."""
     upper = [n.upper() for n in names]
     found = [next((upper.index(n) for n in alts if n in upper), None) for alts, _ in wanted]
     if all(i is not None for i in found):
@@ -259,6 +306,8 @@ def _select_columns(names: list[str], wanted, where: str) -> tuple[list[int], st
                               f"expected one of {[a for a, _ in wanted]})")
     known = {n for alts, _ in wanted for n in alts}
     for (alts, pos) in wanted:
+        if pos is None:
+            raise FitsFormatError(f"{where}: no column {alts[0]} (columns: {names})")
         if pos >= len(names):
             named = f"no column named {alts[0]} and " if alts else ""
             raise FitsFormatError(f"{where}: {named}only {len(names)} columns (expected "
@@ -314,13 +363,15 @@ def _check_ordering(column: np.ndarray, ordering: str, where: str, attrs: dict) 
 
 
 def read_healpix(path, wanted, *, hdu: int | None = None, convert_units: bool = True,
-                 assume_units: str | None = None, allow_unseen: bool = False,
-                 expect_nside: int | None = None, keywords=()) -> HealpixMaps:
+                 assume_units: str | None = None, units: str | None = None, allow_unseen: bool = False,
+                 expect_nside: int | None = None, keywords=(), intensity: tuple[int, ...] = ()) -> HealpixMaps:
     """Read columns of a HEALPix binary table as RING maps.
 
-    wanted: list of ``(accepted names, fallback position)``; hdu: table index (default: the first
-    HEALPix table); convert_units: scale to μK by TUNITn (False for masks); assume_units: unit
-    to use where TUNITn is missing; expect_nside: error if the file's Nside differs; keywords:
+    wanted: list of ``(accepted names, fallback position or None)``; hdu: table index (default:
+    the first HEALPix table); convert_units: scale to μK by TUNITn (False for masks);
+    assume_units: unit to use where TUNITn is missing; units: the values' unit, overriding
+    TUNITn; expect_nside: error if the file's Nside differs; intensity: the indices in ``wanted``
+    of intensity columns (rms up to :data:`RMS_MAX_INTENSITY_K`; others: :data:`RMS_RANGE_K`); keywords:
     header keywords returned in ``keywords`` (from the table, else the primary header; None if absent).
     """
     with open_fits(path) as hdul:
@@ -342,23 +393,28 @@ def read_healpix(path, wanted, *, hdu: int | None = None, convert_units: bool = 
             if value is not None and str(value).strip().upper() != ok:
                 raise FitsFormatError(f"{where}: keyword {key} = {value!r}, expected {ok!r} (full-sky HEALPix map)")
 
-        factors, units = [], []
+        factors, units_in = [], []
         for i in idx:
-            unit = table.columns[i].unit
+            kind = table.columns.dtype.fields[names[i]][0].base.kind
+            if kind not in "biuf":
+                raise FitsFormatError(f"{where}: column {names[i]} has format {table.columns[i].format!r}, "
+                                      "expected real numbers")
+            unit = units or table.columns[i].unit
             if not unit and assume_units and convert_units:
                 add_note(attrs, f"{where}: column {names[i]} has no unit (TUNIT{i + 1}); assumed {assume_units}")
             unit = unit or assume_units
             if convert_units and not unit:
                 raise FitsFormatError(f"{where}: column {names[i]} has no unit (TUNIT{i + 1}); expected K_CMB or uK_CMB")
-            factors.append(unit_factor(unit, f"{where} column {names[i]} (TUNIT{i + 1})") if convert_units else 1.0)
-            units.append(unit)
+            what = "the given unit" if units else f"TUNIT{i + 1}"
+            factors.append(unit_factor(unit, f"{where} column {names[i]} ({what})") if convert_units else 1.0)
+            units_in.append(unit)
         try:  # in the file's precision and ordering, native byte order
             cols = _read_columns(path, table, idx)
         except Exception as exc:  # noqa: BLE001
             raise FitsFormatError(f"{where}: cannot read column(s) {', '.join(attrs['columns'])} "
                                   f"({type(exc).__name__}: {exc}); truncated file?") from exc
         npix = cols[0].size
-        nside_key = _keyword(hdul, hdu, "NSIDE")
+        nside_key = _int_keyword(hdul, hdu, "NSIDE", where)
         try:
             nside = sphere.npix_to_nside(npix)
         except ValueError:
@@ -367,12 +423,12 @@ def read_healpix(path, wanted, *, hdu: int | None = None, convert_units: bool = 
         if any(c.size != npix for c in cols):
             raise FitsFormatError(f"{where}: columns {attrs['columns']} hold {[c.size for c in cols]} values, "
                                   "expected one pixel each per row")
-        if nside_key is not None and int(nside_key) != nside:
+        if nside_key is not None and nside_key != nside:
             raise FitsFormatError(f"{where}: header NSIDE = {nside_key} but the columns hold {npix} pixels (Nside {nside})")
         if expect_nside is not None and nside != int(expect_nside):
             raise FitsFormatError(f"{where}: Nside {nside}, expected {expect_nside}")
-        first, last = _keyword(hdul, hdu, "FIRSTPIX"), _keyword(hdul, hdu, "LASTPIX")
-        if (first is not None and int(first) != 0) or (last is not None and int(last) != npix - 1):
+        first, last = (_int_keyword(hdul, hdu, key, where) for key in ("FIRSTPIX", "LASTPIX"))
+        if first not in (None, 0) or last not in (None, npix - 1):
             raise FitsFormatError(f"{where}: FIRSTPIX/LASTPIX = {first}/{last}, expected 0/{npix - 1} (full sky)")
         found = {key: _keyword(hdul, hdu, key) for key in keywords}
     # one column at a time into the output, each freed once converted
@@ -390,15 +446,16 @@ def read_healpix(path, wanted, *, hdu: int | None = None, convert_units: bool = 
             bad_any = bad if bad_any is None else bad_any | bad
             lo, hi = _extremes(col)
         if convert_units:
-            _check_plausible(col, lo, hi, f"{where} column {names[i]}")
+            rms_max = RMS_MAX_INTENSITY_K if k in intensity else RMS_RANGE_K[1]
+            _check_plausible(col, lo, hi, units_in[k], factors[k] * 1e-6, rms_max, f"{where} column {names[i]}")
         if k == 0:
             _check_ordering(col, ordering, where, attrs)
         _to_ring(col, ordering, maps[k], factors[k])
         del col
     if bad_any is not None and ordering == "NESTED":
         bad_any = bad_any[_nested_rows(nside)]
-    attrs.update({"ordering_in": ordering, "nside_in": nside, "units_in": units,
-                  "units": "uK_CMB" if convert_units else (units[0] or ""),
+    attrs.update({"ordering_in": ordering, "nside_in": nside, "units_in": units_in,
+                  "units": "uK_CMB" if convert_units else (units_in[0] or ""),
                   "n_unseen": 0 if bad_any is None else int(bad_any.sum())})
     return HealpixMaps(maps, nside, bad_any, attrs, found)
 
@@ -407,11 +464,11 @@ def healpix_nside(path, hdu: int | None = None) -> int:
     """Nside of the HEALPix table in ``path`` from its header (NSIDE, else the row count)."""
     with open_fits(path) as hdul:
         hdu = _table_index(hdul, path, hdu)
-        nside = _keyword(hdul, hdu, "NSIDE")
+        nside = _int_keyword(hdul, hdu, "NSIDE", f"{path} HDU {hdu}")
         if nside is None:
             header = hdul[hdu].header
             nside = sphere.npix_to_nside(int(header["NAXIS2"]) * int(re.match(r"\d*", header["TFORM1"]).group() or 1))
-        return int(nside)
+        return nside
 
 
 @dataclass(frozen=True)

@@ -16,11 +16,13 @@ Limits
     ``"quantile"``: numpy quantiles 0.16, 0.5, 0.84 (linear interpolation).
 Combination over thresholds
     Fisher's method (scipy.stats.combine_pvalues) assumes independent thresholds. The
-    calibrated combined p-value ranks the data's Fisher statistic among the simulations' own
-    Fisher statistics, each simulation's per-threshold p-values computed against the other
-    N − 1 simulations; it holds whatever the threshold correlations. Both combine add-one
-    p-values, whatever the estimator of the reported ones: k/N is 0 for a map beyond every
-    simulation at one threshold, and −2 ln 0 = ∞ would tie it with every other such map.
+    calibrated combined p-value pools the data and the N simulations: every member's
+    per-threshold p-values are its add-one ranks among the N + 1 (the data's are its add-one
+    p-values), and the data's Fisher statistic is ranked among all N + 1 members' own; under
+    the null the members are exchangeable, so it holds at any N and whatever the threshold
+    correlations. Both combine add-one p-values, whatever the estimator of the reported ones:
+    k/N is 0 for a map beyond every simulation at one threshold, and −2 ln 0 = ∞ would tie it
+    with every other such map.
 Local statistics (a ``patch`` dim)
     The same per patch, and a whole-sky p calibrated on the simulations' own smallest patch
     p (:func:`local_inference`).
@@ -100,14 +102,6 @@ def _reduce(observed: xr.DataArray, sims: xr.DataArray, *, tail: str, estimator:
     return out.assign_coords(result=RESULT)
 
 
-def _loo_fisher(values: np.ndarray) -> np.ndarray:
-    """Fisher statistic −2 Σ ln p of every simulation against the others: ``(nsim,)``.
-
-    values: ``(nsim, nnu)``; p per threshold (of a lower value), add-one over the N − 1 others:
-    (#{others ≤ it} + 1) / N."""
-    return -2.0 * np.log(_pooled_p(values)).sum(axis=1)
-
-
 def _pooled_p(values: np.ndarray) -> np.ndarray:
     """p (of a lower value) of every member of a pooled ensemble against the others, along
     axis 0 of ``values (n, ...)``: (#{others ≤ it} + 1) / n, ties counted against it."""
@@ -143,7 +137,8 @@ def local_inference(observed: xr.DataArray, sims: xr.DataArray, *, tail: str = "
     """
     sign = 1.0 if tail == "lower" else -1.0
     if "nu" in observed.dims:
-        observed, sims = observed.sel(nu=slice(*nu_range)), sims.sel(nu=slice(*nu_range))
+        window = statistics.nu_window(*nu_range)
+        observed, sims = observed.sel(nu=window), sims.sel(nu=window)
     pooled = sign * np.concatenate([np.asarray(observed.transpose("patch", ...).values, np.float64)[None],
                                     np.asarray(sims.transpose("sim", "patch", ...).values, np.float64)])
     finite = np.isfinite(pooled).all(axis=0)
@@ -170,30 +165,29 @@ def local_inference(observed: xr.DataArray, sims: xr.DataArray, *, tail: str = "
     return out
 
 
-def combine_thresholds(sims: xr.DataArray, p_observed: xr.DataArray, *, tail: str = "lower") -> xr.Dataset:
+def combine_thresholds(observed: xr.DataArray, sims: xr.DataArray, *, tail: str = "lower") -> xr.Dataset:
     """Fisher and calibrated combined p-values over the ``nu`` of the inputs (scalars).
 
-    sims ``(sim, nu)``, p_observed ``(nu)`` the data's add-one p-values with the same ``tail``
-    (in (0, 1]): computed eagerly (small)."""
+    observed ``(nu)``, sims ``(sim, nu)``: computed eagerly (small). The data and the N
+    simulations are pooled and treated alike: each member's p per threshold is its add-one
+    rank among the N + 1 ((#{others at least as extreme} + 1)/(N + 1), the data's add-one
+    p-value), its Fisher statistic −2 Σ ln p, and the calibrated p the rank of the data's
+    Fisher statistic among all N + 1 (valid at any N and any correlation between thresholds:
+    under the null the members are exchangeable)."""
     sign = 1.0 if tail == "lower" else -1.0
-    sims_np = sign * np.asarray(sims.transpose("sim", "nu").values, dtype=np.float64)
-    p_obs = np.asarray(p_observed.values, dtype=np.float64)
-    if not np.all(p_obs > 0):
-        raise ValueError(f"{sims.name}: Fisher's combination needs p-values above 0 (add-one), got {p_obs.min():g}")
-    fisher_obs = float(-2.0 * np.log(p_obs).sum())
-    fisher_p = float(scipy.stats.combine_pvalues(p_obs, method="fisher").pvalue)
-    fisher_sims = _loo_fisher(sims_np)
-    n = fisher_sims.size
-    calibrated = (np.sum(fisher_sims >= fisher_obs) + 1.0) / (n + 1.0)
-    k = sims_np.shape[1]
-    sims_fisher_p = scipy.stats.chi2.sf(fisher_sims, 2 * k)
+    pooled = sign * np.concatenate([np.asarray(observed.transpose("nu").values, np.float64)[None],
+                                    np.asarray(sims.transpose("sim", "nu").values, np.float64)])
+    fisher = -2.0 * np.log(_pooled_p(pooled)).sum(axis=1)
+    fisher_p = float(scipy.stats.combine_pvalues(_pooled_p(pooled)[0], method="fisher").pvalue)
+    calibrated = np.sum(fisher >= fisher[0]) / fisher.size
+    sims_fisher_p = scipy.stats.chi2.sf(fisher[1:], 2 * pooled.shape[1])
     ks = scipy.stats.kstest(sims_fisher_p, "uniform")
     return xr.Dataset(
         {
             "fisher_p": ((), fisher_p, {"long_name": "Fisher-combined p-value (assumes independent thresholds)"}),
             "calibrated_p": ((), calibrated, {
-                "long_name": "combined p-value calibrated on the simulations' own Fisher statistics"}),
-            "fisher_statistic": ((), fisher_obs),
+                "long_name": "rank of the Fisher statistic among the data's and the simulations' own"}),
+            "fisher_statistic": ((), float(fisher[0])),
             "fisher_ks": ((), float(ks.statistic), {
                 "long_name": "KS distance from uniform of the simulations' own Fisher p-values",
                 "ks_pvalue": float(ks.pvalue)}),
@@ -203,22 +197,40 @@ def combine_thresholds(sims: xr.DataArray, p_observed: xr.DataArray, *, tail: st
 
 
 def threshold_correlation(sims: xr.DataArray) -> xr.DataArray:
-    """Correlation matrix ``(nu, nu_)`` of a statistic between thresholds, over simulations."""
+    """Correlation matrix ``(nu, nu_)`` of a statistic between thresholds, over simulations
+    (NaN for one simulation)."""
     values = np.asarray(sims.transpose("sim", "nu").values, dtype=np.float64)
     nu = sims.nu.values
-    return xr.DataArray(np.atleast_2d(np.corrcoef(values, rowvar=False)), dims=("nu", "nu_"), coords={"nu": nu, "nu_": nu.copy()},
+    matrix = np.corrcoef(values, rowvar=False) if values.shape[0] > 1 else np.full((nu.size, nu.size), np.nan)
+    return xr.DataArray(np.atleast_2d(matrix), dims=("nu", "nu_"), coords={"nu": nu, "nu_": nu.copy()},
                         attrs={"long_name": "correlation between thresholds over the simulations"})
+
+
+BETA_MIN_SIMS = 5
+"""Fewer simulations than this get no Beta fit (NaN parameters): the likelihood has no
+usable maximum for one or two values."""
+
+
+def beta_parameters(values: np.ndarray) -> tuple[float, float]:
+    """Maximum-likelihood Beta (a, b) on [0, 1] of ``values (n,)``; NaN for fewer than
+    :data:`BETA_MIN_SIMS` values, values outside (0, 1) or all equal."""
+    values = np.asarray(values, dtype=np.float64)
+    if values.size < BETA_MIN_SIMS or not np.all((values > 0) & (values < 1)) or np.ptp(values) == 0:
+        return np.nan, np.nan
+    a, b, _, _ = scipy.stats.beta.fit(values, floc=0.0, fscale=1.0)
+    return a, b
 
 
 def beta_fit(sims: xr.DataArray) -> xr.Dataset:
     """Beta-distribution fit of α at each threshold (support [0, 1], maximum likelihood):
-    parameters a, b and the Kolmogorov–Smirnov distance and p-value (optimistic: fitted)."""
+    parameters a, b and the Kolmogorov–Smirnov distance and p-value (optimistic: fitted); NaN
+    where :func:`beta_parameters` gives none."""
     values = np.asarray(sims.transpose("nu", "sim").values, dtype=np.float64)
     rows = []
     for v in values:
-        a, b, _, _ = scipy.stats.beta.fit(v, floc=0.0, fscale=1.0)
-        ks = scipy.stats.kstest(v, "beta", args=(a, b))
-        rows.append((a, b, ks.statistic, ks.pvalue))
+        a, b = beta_parameters(v)
+        ks = scipy.stats.kstest(v, "beta", args=(a, b)) if np.isfinite(a) else None
+        rows.append((a, b, ks.statistic if ks else np.nan, ks.pvalue if ks else np.nan))
     a, b, ks_d, ks_p = np.array(rows).T
     return xr.Dataset(
         {"beta_a": ("nu", a), "beta_b": ("nu", b), "beta_ks": ("nu", ks_d), "beta_ks_p": ("nu", ks_p)},
@@ -299,11 +311,9 @@ def infer(
     ).assign_attrs({**sims.attrs, **{f"p_tail_{s.name}": s.tail for s in stats}})
     if not combine:
         return out
-    sel = {"nu": slice(*nu_range)}
+    sel = {"nu": statistics.nu_window(*nu_range)}
     for stat in (s for s in stats if s.combine):  # of add-one p-values (module doc)
-        p = out[stat.name] if estimator == "add-one" else _reduce(
-            observed[stat.name], sims[stat.name], tail=stat.tail, estimator="add-one", limits=limits)
-        parts = combine_thresholds(sims[stat.name].sel(sel), p.sel(result="p").sel(sel), tail=stat.tail)
+        parts = combine_thresholds(observed[stat.name].sel(sel), sims[stat.name].sel(sel), tail=stat.tail)
         out = out.merge(parts.rename({k: f"{stat.name}_{k}" for k in parts.data_vars}))
         out[f"{stat.name}_correlation"] = threshold_correlation(sims[stat.name])
     for stat in (s for s in stats if s.beta and beta):

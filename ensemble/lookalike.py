@@ -91,10 +91,15 @@ def write_lookalikes(outdir, nside: int = 256, nsims: int = 4, seed: int = 0, *,
 
     nsims: CMB simulations 0..nsims−1 except ``missing_cmb`` (as FFP10's 00970); nnoise: noise
     simulations (default nsims); returns ``{kind: [paths]}`` for kinds ``maps``, ``cmb``,
-    ``noise``, ``mask``, ``dust``.
+    ``noise``, ``mask``, ``dust``. ValueError for an Nside that is not a power of 2 or fewer
+    than one simulation.
     """
     outdir = Path(outdir)
     nnoise = nsims if nnoise is None else nnoise
+    if not (isinstance(nside, int) and nside >= 1 and nside & (nside - 1) == 0):
+        raise ValueError(f"look-alikes: nside must be a power of 2, got {nside!r}")
+    if nsims < 1 or nnoise < 0:
+        raise ValueError(f"look-alikes: need nsims ≥ 1 and nnoise ≥ 0, got {nsims} and {nnoise}")
     written: dict[str, list[Path]] = {k: [] for k in ("maps", "cmb", "noise", "mask", "dust")}
     mask = lookalike_mask(nside, np.random.default_rng([seed, 4]))
     written["mask"].append(write_healpix_table(outdir / MASK_NAME.format(nside=nside), {"PMASK": mask},

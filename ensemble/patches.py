@@ -165,8 +165,8 @@ class Layout:
         fraction = unmasked / np.maximum(total, 1)
         kept = np.flatnonzero((unmasked > 0) & (fraction >= scheme.min_fraction))
         if kept.size == 0:
-            raise ValueError(f"patches: no patch has {scheme.min_fraction:g} of its pixels unmasked "
-                             f"(mask {footprint.name!r})")
+            raise ValueError(f"patches: no patch has at least {scheme.min_fraction:.0%} of its pixels unmasked "
+                             f"(mask {footprint.name!r}); lower patches.min_fraction")
         groups, taken = [], []  # greedily: each patch joins the first group it does not overlap
         for index, patch in enumerate(kept):
             pixels = members[patch]

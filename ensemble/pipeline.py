@@ -32,7 +32,7 @@ import xarray as xr
 from . import store
 from .compute import Executor, Interrupted, check_memory, ingest_task_bytes, task_bytes
 from .measurement import MAX_MAPS, MeasurementSpec, measure_batch
-from .conventions import PROVENANCE_KEYS, default_lmax, digest, jsonable
+from .conventions import PROVENANCE_KEYS, check_group_name, default_lmax, digest, jsonable
 from .provenance import provenance_attrs
 
 
@@ -196,11 +196,17 @@ def measure(ensemble, results, spec: MeasurementSpec, *, group: str = "default",
     executor = _resolve(executor)
     results = Path(results)
     spec.check_fields(ensemble)
+    failed = getattr(ensemble, "failed", [])
+    if failed:
+        warnings.warn(f"map store {ensemble.path}: {len(failed)} sims whose files could not be read are left out "
+                      f"(ids {failed[:10]}{', …' if len(failed) > 10 else ''}; their errors are in the store "
+                      "attribute failed_sims): fix the files and rerun `ensemble ingest` to add them", IngestWarning,
+                      stacklevel=2)
     attrs = {**ensemble.attrs(), **spec.attrs()}
     chunk = chunk_size or 16
     check_memory(executor, task_bytes(ensemble.nside, attrs.get("lmax", default_lmax(ensemble.nside)),
                                       min(chunk, MAX_MAPS)), f"measure {results}")
-    store.check_group_name(group)
+    check_group_name(group)
     with store.writing(results, kind="result"):
         table = store.open_table(results, f"{group}/sims", partial(spec.template, ensemble.nside), ensemble.sims,
                                  chunk=chunk, attrs={**attrs, **provenance_attrs(config)},
@@ -221,19 +227,43 @@ def measure(ensemble, results, spec: MeasurementSpec, *, group: str = "default",
 
 # --- infer and report ---------------------------------------------------------------------------
 
+def _sims_label(sims) -> str:
+    """How an inference records the sims it used: ``all``, or their count and digest."""
+    return "all" if sims is None else f"{len(sims)} ids, sha256 {digest(np.asarray(sims, np.int64))[:16]}"
+
+
+def _inferred_sims(results, group: str, sims) -> xr.Dataset:
+    """The ``sims`` part of a group, at the ids ``sims`` (None: all); ValueError naming the ids
+    it lacks."""
+    from . import query
+
+    table = query.open_part(results, group, "sims")
+    if sims is None:
+        return table
+    ids = np.asarray(sims, np.int64)
+    lacking = ids[~np.isin(ids, table.sim.values)]
+    if lacking.size:
+        more = ", …" if lacking.size > 10 else ""
+        raise ValueError(f"{results}/{group}: {lacking.size} of the {ids.size} sims to infer are not measured (ids "
+                         f"{lacking[:10].tolist()}{more}); run `ensemble measure` first")
+    return table.sel(sim=ids)
+
+
 def infer(results, group: str | None = None, *, estimator: str = "add-one", limits: str = "index",
-          nu_range: tuple[float, float] = (-2.0, 2.0), beta: bool = True, config: dict | None = None) -> xr.Dataset:
+          nu_range: tuple[float, float] = (-2.0, 2.0), beta: bool = True, sims=None,
+          config: dict | None = None) -> xr.Dataset:
     """Infer observed vs sims of ``results``/``group`` (:func:`ensemble.inference.infer`) and
-    write ``<group>/inference`` (replacing an earlier one atomically). Returns it (lazy)."""
-    from . import inference, query
+    write ``<group>/inference`` (replacing an earlier one atomically). sims: the ids to
+    compare with (None: every sim of the group). Returns it (lazy)."""
+    from . import inference, query, statistics
 
     results = Path(results)
     group = query.resolve_group(results, group)
-    sims, observed = query.open_part(results, group, "sims"), query.open_part(results, group, "observed")
+    observed = query.open_part(results, group, "observed")
+    chosen, sims = sims, _inferred_sims(results, group, sims)
     options = {"estimator": estimator, "limits": limits, "nu_range": tuple(nu_range), "beta": beta}
     nu = sims.nu.values
-    inside = (nu >= nu_range[0]) & (nu <= nu_range[1])
-    if not inside.any():
+    if not sims.nu.sel(nu=statistics.nu_window(*nu_range)).size:
         raise ValueError(f"nu range [{nu_range[0]:g}, {nu_range[1]:g}] holds no threshold of {results}/{group} "
                          f"(thresholds {nu[0]:g}..{nu[-1]:g}); nothing was written")
     ds = inference.infer(observed, sims, **options).load()
@@ -242,6 +272,7 @@ def infer(results, group: str | None = None, *, estimator: str = "add-one", limi
                   if k not in PROVENANCE_KEYS and sims.attrs.get(k) != v})
     ds.attrs = jsonable({**attrs, "results_store": f"{results}/{group}",
                          **{f"infer_{k}": (list(v) if isinstance(v, tuple) else v) for k, v in options.items()},
+                         "infer_sims": _sims_label(chosen),
                          **provenance_attrs(config)})
     with store.writing(results, kind="result"):
         store.write_dataset(ds, results, f"{group}/inference")
@@ -262,7 +293,7 @@ def report(results, group: str | None, out, *, maps=None, footprint=None, spectr
 
     group = query.resolve_group(results, group)
     for name in (group, noise_group) if noise_group is not None else (group,):
-        options = INFER_DEFAULTS | (infer_options or {})
+        options = INFER_DEFAULTS | (infer_options or {}) | ({} if name == group else {"sims": None})
         if reinfer or not inference_current(results, name, options):
             infer(results, name, **options, config=config)
     spec = None if maps is None else spectra(results, group, maps, footprint, nsims=spectra_sims,
@@ -272,7 +303,7 @@ def report(results, group: str | None, out, *, maps=None, footprint=None, spectr
                                 stores={label: path for label, path in (("maps", maps), ("noise maps", noise)) if path})
 
 
-INFER_DEFAULTS = {"estimator": "add-one", "limits": "index", "nu_range": (-2.0, 2.0), "beta": True}
+INFER_DEFAULTS = {"estimator": "add-one", "limits": "index", "nu_range": (-2.0, 2.0), "beta": True, "sims": None}
 """The options of :func:`infer` when none are given."""
 
 
@@ -354,6 +385,16 @@ def _ingest_sim(item, ensembles: dict, targets: dict) -> tuple[int, dict, dict]:
     return sim, status, notes
 
 
+def _file_stat(attrs: dict) -> list[int] | None:
+    """``[size, mtime_ns]`` of the file an observed map was read from (its attrs' ``file``), or
+    None if unknown or unreadable."""
+    try:
+        stat = Path(attrs["file"]).stat()
+    except (KeyError, TypeError, OSError):
+        return None
+    return [stat.st_size, stat.st_mtime_ns]
+
+
 def _prepare_observed(kinds, ensembles: dict) -> list:
     """The prepared observed maps of ``kinds``, one after the other (one input map in memory)."""
     return [ensembles[k].observed() for k in kinds]
@@ -377,13 +418,21 @@ def ingest(ensembles: dict, stores: dict, sims=None, *, skip_bad_files: bool = F
             locks.enter_context(store.writing(path, kind="map"))
             reports[kind], targets[kind] = _open_ingested(kind, Path(path), ensembles[kind], sims, config)
         held = {k: store.observed_map(p) for k, p in stores.items()}
-        lacking = [k for k, observed in held.items() if observed is None]
         shared = executor.share(ensembles)
-        for observed in executor.map(_prepare_observed, [lacking], shared, label="observed maps") if lacking else []:
-            for kind, (maps, attrs) in zip(lacking, observed):
+        kinds = [k for k, observed in held.items() if observed is None or  # lacking, or its file changed since
+                 _file_stat(observed[1]) not in (None, observed[1].get("file_stat"))]
+        for observed in executor.map(_prepare_observed, [kinds], shared, label="observed maps") if kinds else []:
+            for kind, (maps, attrs) in zip(kinds, observed):
                 _warn_notes(attrs.get("notes", []), warned)
-                store.write_observed_map(stores[kind], maps, attrs)
-                held[kind] = maps, attrs
+                attrs = {**attrs, "file_stat": _file_stat(attrs)}
+                if held[kind] is None or held[kind][1]["observed_sha256"] == digest(np.asarray(maps, dtype=np.float32)):
+                    store.write_observed_map(stores[kind], maps, attrs)  # (the same map: its file's stat recorded)
+                    held[kind] = maps, attrs
+                else:
+                    raise store.StoreMismatch(
+                        f"map store {stores[kind]}: its observed map is not the one {attrs.get('file', 'the source')} "
+                        "gives now (the file, or its beam, changed since the store was made); the sims prepared "
+                        "with the old one would not match: use another store, or restore the file")
         nside_in = max((observed[1].get("nside_in", 0) for observed in held.values() if observed), default=0)
         if nside_in:  # known from the observed maps' files
             check_memory(executor, ingest_task_bytes(nside_in), f"ingest of Nside-{nside_in} files")
@@ -530,6 +579,8 @@ def steps_selected(until: str | None = None, only: str | None = None) -> tuple[s
     for name in (until, only):
         if name is not None and name not in STEPS:
             raise ValueError(f"unknown step {name!r}; steps: {', '.join(STEPS)}")
+    if until is not None and only is not None:
+        raise ValueError(f"--until {until} and --only {only}: give one of them")
     if only is not None:
         return (only,)
     return STEPS[:STEPS.index(until) + 1] if until is not None else STEPS
@@ -539,7 +590,11 @@ def run(tasks, *, until: str | None = None, only: str | None = None) -> Iterator
     """Do the ``tasks`` of the selected steps in order, skipping those that are current;
     yields ``(task, what it did or "complete")`` as each is done."""
     selected = steps_selected(until, only)
-    for task in (t for t in tasks if t.step in selected):
+    chosen = [t for t in tasks if t.step in selected]
+    if only is not None and not chosen:
+        raise ValueError(f"--only {only}: this config has no {only} step (its steps: "
+                         f"{', '.join(dict.fromkeys(t.step for t in tasks)) or 'none'})")
+    for task in chosen:
         if task.current is not None and task.current():
             yield task, "complete"
         else:
@@ -555,9 +610,11 @@ def inference_current(results, group: str, options: dict) -> bool:
         return False
     held = query.open_part(results, group, "inference")
     sims, observed = query.open_part(results, group, "sims"), query.open_part(results, group, "observed")
-    expect = {**{f"infer_{k}": v for k, v in options.items()},
+    chosen = options.get("sims")
+    expect = {**{f"infer_{k}": v for k, v in options.items() if k != "sims"}, "infer_sims": _sims_label(chosen),
               "observed_observed_sha256": observed.attrs.get("observed_sha256")}
-    return int(held.nsim) == sims.sizes["sim"] and store.same_attrs(held.attrs, expect)
+    nsim = sims.sizes["sim"] if chosen is None else len(chosen)
+    return int(held.nsim) == nsim and store.same_attrs(held.attrs, expect)
 
 
 def spectra_current(results, group: str, maps, footprint, *, nsims: int = 100, apodization_deg: float = 5.0,
@@ -577,8 +634,17 @@ def spectra(results, group: str, maps, footprint, *, nsims: int = 100, apodizati
     """The EE spectra of the map store ``maps`` (:func:`ensemble.report.spectra`) and, with a
     noise-only map store ``noise``, the data's γ, written to ``<group>/spectra`` unless it holds
     them for these settings and maps already. Returns them."""
+    from . import query
     from . import report as reports
 
+    measured = query.open_part(results, group, "observed").attrs.get("observed_sha256")
+    held = store.observed_map(maps)
+    if measured and held and held[1].get("observed_sha256") != measured:
+        raise ValueError(f"map store {maps} holds another observed map than the one measured in {results}/{group} "
+                         f"(sha256 {held[1].get('observed_sha256', '?')[:12]} against {measured[:12]}); give the "
+                         "map store the group was measured from")
+    if nsims < 2:
+        raise ValueError(f"spectra of {nsims} simulations: expected at least 2")
     options = {"nsims": nsims, "apodization_deg": apodization_deg, "noise": noise}
     if not spectra_current(results, group, maps, footprint, **options):
         footprint = reports.checked_footprint(results, group, footprint)

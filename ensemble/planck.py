@@ -16,6 +16,7 @@ NSIDE, units and UNSEEN checks); on top of it:
 
 from __future__ import annotations
 
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +25,7 @@ from typing import ClassVar
 import numpy as np
 
 from . import sphere
-from .beams import gaussian_beam
+from .beams import check_beam, check_fwhm, gaussian_beam
 from .healpix_fits import (FitsFormatError, FitsFormatWarning, add_note, healpix_nside, open_fits,
                            read_healpix, write_healpix_table)
 from .sources import Source
@@ -64,6 +65,11 @@ class PlanckFormatWarning(FitsFormatWarning):
 def component_map_name(pipeline: str, nside: int, split: str = "full", release: str = "R3.00") -> str:
     """The file name of a component-separated map, e.g. ``COM_CMB_IQU-smica_2048_R3.00_full.fits``."""
     return COMPONENT_MAP.format(pipeline=pipeline, nside=f"{nside:04d}", release=release, split=split)
+
+
+def absolute(path) -> Path:
+    """``path`` made absolute and normalised (symbolic links kept), as recorded in attrs."""
+    return Path(os.path.abspath(path))
 
 
 def kind_parts(kind: str) -> tuple[str, ...]:
@@ -111,7 +117,7 @@ def read_qu(path, *, intensity: bool = False, hdu: int | None = None, allow_unse
     ``Q_POLARISATION``, …) else at positions 1, 2 (I at 0). No beam (see :func:`read_component_map`)."""
     wanted = ([(I_NAMES, 0)] if intensity else []) + [(Q_NAMES, 1), (U_NAMES, 2)]
     read = read_healpix(path, wanted, hdu=hdu, allow_unseen=allow_unseen, assume_units=assume_units,
-                        expect_nside=expect_nside, keywords=("POLCCONV",))
+                        expect_nside=expect_nside, keywords=("POLCCONV",), intensity=(0,) if intensity else ())
     polcconv = read.keywords["POLCCONV"]
     read.attrs["polcconv_in"] = None if polcconv is None else str(polcconv).strip()
     read.maps[-1] *= _polcconv(read.attrs["polcconv_in"], f"{path} HDU {read.attrs['hdu']}", read.attrs)
@@ -129,7 +135,8 @@ class BeamTransfer:
 
 
 def read_beam(path) -> BeamTransfer | None:
-    """The HDU with INT_BEAM and POL_BEAM columns (any extension name), or None if there is none."""
+    """The HDU with INT_BEAM and POL_BEAM columns (any extension name), or None if there is none;
+    each column checked by :func:`ensemble.beams.check_beam`."""
     from astropy.io import fits
 
     with open_fits(path) as hdul:
@@ -139,22 +146,25 @@ def read_beam(path) -> BeamTransfer | None:
             upper = [n.upper() for n in h.columns.names]
             if "INT_BEAM" in upper and "POL_BEAM" in upper:
                 try:
-                    bt = np.array(h.data.field(upper.index("INT_BEAM")), dtype=np.float64).ravel()
-                    bp = np.array(h.data.field(upper.index("POL_BEAM")), dtype=np.float64).ravel()
+                    bt, bp = (np.array(h.data.field(upper.index(c)), dtype=np.float64).ravel()
+                              for c in ("INT_BEAM", "POL_BEAM"))
                 except Exception as exc:  # noqa: BLE001
                     raise FitsFormatError(f"{path} HDU {i}: cannot read INT_BEAM/POL_BEAM ({exc})") from exc
-                return BeamTransfer(bt, bp, f"{path} HDU {i} ({h.name})")
+                where = f"{path} HDU {i} ({h.name})"
+                return BeamTransfer(check_beam(bt, f"INT_BEAM of {where}"), check_beam(bp, f"POL_BEAM of {where}"),
+                                    where)
     return None
 
 
 def _gaussian(fwhm_arcmin: float, nside: int, spin: int = 2) -> np.ndarray:
     """The Gaussian b_l ``(4·nside + 1,)`` that replaces a file's beam (spin 2: polarization,
-    0: intensity)."""
-    return gaussian_beam(float(fwhm_arcmin), 4 * nside, spin=spin)
+    0: intensity), checked by :func:`ensemble.beams.check_beam`."""
+    fwhm = check_fwhm(fwhm_arcmin, "gaussian beam")
+    return check_beam(gaussian_beam(fwhm, 4 * nside, spin=spin), _gaussian_name(fwhm, spin))
 
 
-def _gaussian_name(fwhm_arcmin: float) -> str:
-    return f"gaussian fwhm={float(fwhm_arcmin):g} arcmin (spin 2)"
+def _gaussian_name(fwhm_arcmin: float, spin: int = 2) -> str:
+    return f"gaussian fwhm={float(fwhm_arcmin):g} arcmin (spin {spin})"
 
 
 def read_component_map(path, *, fwhm_arcmin: float | None = None, intensity: bool = False,
@@ -310,9 +320,11 @@ class PlanckSource(Source):
                  intensity: bool = False):
         kind_parts(kind)
         self.intensity = intensity
-        self.data_dir = Path(data_dir)
-        self.sims_dir = Path(sims_dir) if sims_dir is not None else self.data_dir
-        self.observed_file = Path(observed_file) if observed_file is not None else None
+        self.data_dir = absolute(data_dir)
+        self.sims_dir = absolute(sims_dir) if sims_dir is not None else self.data_dir
+        self.observed_file = absolute(observed_file) if observed_file is not None else None
+        if fwhm_arcmin is not None:
+            fwhm_arcmin = check_fwhm(fwhm_arcmin, f"source {self.name}")
         self.split, self.kind, self.fwhm_arcmin, self.allow_unseen = split, kind, fwhm_arcmin, allow_unseen
         self._observed = self._ffp10 = self._nside = None
 

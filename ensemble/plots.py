@@ -15,6 +15,7 @@ import xarray as xr
 from matplotlib.colors import ListedColormap
 from matplotlib.figure import Figure
 
+from . import inference
 from .conventions import UNSEEN
 from .statistics import STATISTICS
 
@@ -65,11 +66,12 @@ def distribution_figure(sims: xr.Dataset, name: str = "alpha", nu: float = 0.0, 
     ax = ax or _axes()
     at = sims[name].sel(nu=nu, method="nearest")
     values = np.asarray(at.values)
-    a, b, _, _ = scipy.stats.beta.fit(values, floc=0.0, fscale=1.0)
+    a, b = inference.beta_parameters(values)
     ax.hist(values, bins=int(np.clip(values.size // 5, 10, 40)), density=True, color="tab:blue", alpha=0.7,
             label=f"{values.size} simulations")
-    x = np.linspace(values.min(), values.max(), 300)
-    ax.plot(x, scipy.stats.beta.pdf(x, a, b), "k", label=f"Beta(a={a:.1f}, b={b:.2f})")
+    if np.isfinite(a):
+        x = np.linspace(values.min(), values.max(), 300)
+        ax.plot(x, scipy.stats.beta.pdf(x, a, b), "k", label=f"Beta(a={a:.1f}, b={b:.2f})")
     ax.set_xlabel(f"{_label(name)} at " + rf"$\nu$ = {float(at.nu):.2f}")
     ax.set_ylabel("probability density")
     ax.legend(fontsize=8)

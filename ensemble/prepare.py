@@ -32,8 +32,8 @@ from .beams import gaussian_beam
 from .conventions import ALL_FIELDS, FIELDS, SKY_FIELDS
 from .validation import check_finite, check_nside
 
-__all__ = ["PreparationConfig", "transfer", "e_transfer", "analyse_spin", "field_spin", "field_alm", "analyse",
-           "analyse_e", "prepare_alm", "prepare_map", "prepare_e"]
+__all__ = ["PreparationConfig", "transfer", "e_transfer", "check_lmax", "analyse_spin", "field_spin", "field_alm",
+           "analyse", "analyse_e", "prepare_alm", "prepare_map", "prepare_e"]
 
 
 @dataclass(frozen=True)
@@ -89,13 +89,14 @@ class PreparationConfig:
         return prepare_map(i, q, u, beam_in=beam_in, nside_in=nside_in, config=self)
 
 
-def transfer(beam_in: np.ndarray, nside_in: int, config: PreparationConfig) -> np.ndarray:
+def transfer(beam_in: np.ndarray, nside_in: int, config: PreparationConfig, where: str = "beam_in") -> np.ndarray:
     """``f_l = b_out / (b_in · p_in)`` of ``config.field`` for 0 ≤ l ≤ lmax, zero for l < 2
-    ``(lmax+1,)``."""
+    ``(lmax+1,)``; errors name the beam as ``where``."""
     lmax = config.ell_max
+    check_lmax(lmax, nside_in, f"Nside-{nside_in} maps")
     beam_in = np.asarray(beam_in, dtype=np.float64)
     if beam_in.ndim != 1 or beam_in.size < lmax + 1:
-        raise ValueError(f"beam_in: need b_l for 0 ≤ l ≤ {lmax}, got shape {beam_in.shape}")
+        raise ValueError(f"{where}: need b_l for 0 ≤ l ≤ {lmax}, got shape {beam_in.shape}")
     den = beam_in[: lmax + 1].copy()
     temperature = config.field == "T"
     if config.pixwin_in:
@@ -104,7 +105,8 @@ def transfer(beam_in: np.ndarray, nside_in: int, config: PreparationConfig) -> n
         den *= pixel_window(nside_in, lmax, pol=True)[0 if temperature else 1]
     if np.any(den[2:] <= 0) or not np.all(np.isfinite(den[2:])):
         bad = int(np.flatnonzero((den[2:] <= 0) | ~np.isfinite(den[2:]))[0]) + 2
-        raise ValueError(f"beam_in × pixel window is not positive at l = {bad}: cannot deconvolve up to lmax {lmax}")
+        raise ValueError(f"{where}: b_l × pixel window is not positive at l = {bad}: cannot deconvolve up to "
+                         f"lmax {lmax}")
     out = np.zeros(lmax + 1)
     out[2:] = gaussian_beam(config.fwhm_out_arcmin, lmax, spin=0 if temperature else config.beam_out_spin)[2:] / den[2:]
     return out
@@ -115,17 +117,24 @@ def e_transfer(beam_in: np.ndarray, nside_in: int, config: PreparationConfig) ->
     return transfer(beam_in, nside_in, replace(config, field="E"))
 
 
-def analyse_spin(i, q, u, spin: int, lmax: int, niter: int = 3, nthreads: int = 1) -> np.ndarray:
-    """The a_lm of full-sky RING maps ``(npix,)`` up to ``lmax``, ``niter`` iterations: spin 0,
-    T_lm ``(nalm,)`` from I; spin 2, [E_lm, B_lm] ``(2, nalm)`` from Q, U. The maps the spin
-    does not use may be None."""
+def check_lmax(lmax: int, nside_in: int, where: str) -> None:
+    """ValueError naming ``where`` if ``lmax`` exceeds what Nside-``nside_in`` maps hold, 3·Nside − 1."""
+    if lmax > 3 * nside_in - 1:
+        raise ValueError(f"{where}: Nside {nside_in} holds l ≤ {3 * nside_in - 1}, but the preparation needs lmax "
+                         f"{lmax} (lower nside_out or lmax, or use maps of a higher Nside)")
+
+
+def analyse_spin(i, q, u, spin: int, lmax: int, niter: int = 3, nthreads: int = 1, where: str = "maps") -> np.ndarray:
+    """The a_lm of full-sky RING maps ``(npix,)`` up to ``lmax`` (≤ 3·Nside − 1), ``niter``
+    iterations: spin 0, T_lm ``(nalm,)`` from I; spin 2, [E_lm, B_lm] ``(2, nalm)`` from Q, U.
+    The maps the spin does not use may be None; errors name them as ``where``."""
     if spin == 0:
         if i is None:
             raise ValueError("T needs the I map; read it with the source (intensity=True)")
         i = np.asarray(i, dtype=np.float64)
         if i.ndim != 1:
             raise ValueError(f"I must be a 1-D map, got shape {i.shape}")
-        check_nside(i.size, "I map")
+        check_lmax(lmax, check_nside(i.size, "I map"), f"I of {where}")
         check_finite(i[None], "I map", axes={"map": ["I"], "pixel": range(i.size)})
         return sphere.map2alm(i, lmax, niter=niter, nthreads=nthreads)
     if q is None or u is None:
@@ -134,7 +143,7 @@ def analyse_spin(i, q, u, spin: int, lmax: int, niter: int = 3, nthreads: int = 
     u = np.asarray(u)
     if q.shape != u.shape or q.ndim != 1:
         raise ValueError(f"Q and U must be 1-D maps of one size, got shapes {q.shape} and {u.shape}")
-    check_nside(q.size, "Q/U maps")
+    check_lmax(lmax, check_nside(q.size, "Q/U maps"), f"Q/U of {where}")
     qu = _stacked(q, u)
     check_finite(qu, "Q/U maps", axes={"map": ["Q", "U"], "pixel": range(q.size)})  # labels made only on error
     return sphere.map2alm(qu, lmax, spin=2, niter=niter, nthreads=nthreads)

@@ -63,7 +63,8 @@ def open_part(path, group: str | None = None, part: str = "inference") -> xr.Dat
     group = resolve_group(path, group)
     have = groups(path)[group]
     if part not in have:
-        hint = " (run `ensemble infer` first)" if part == "inference" else ""
+        hint = {"inference": " (run `ensemble infer` first)",
+                "observed": " (its measurement did not finish: rerun `ensemble measure`)"}.get(part, "")
         raise ValueError(f"result store {path} group {group!r}: no part {part!r}{hint} (have: {have})")
     return xr.open_zarr(path, group=f"{group}/{part}", consolidated=False)
 
@@ -122,7 +123,7 @@ def _select_nu(ds, dim: str, nu, text: str):
     values = ds[dim].values
     span = f"thresholds {values.min():g}..{values.max():g}"
     if isinstance(nu, slice):
-        out = ds.sel({dim: nu})
+        out = ds.sel({dim: statistics.nu_window(nu.start, nu.stop)})
         if out.sizes[dim] == 0:
             ends = ", ".join("" if v is None else f"{v:g}" for v in (nu.start, nu.stop))
             raise ValueError(f"--nu {text}: no threshold in [{ends}] ({span})")

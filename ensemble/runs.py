@@ -74,15 +74,21 @@ def measured_store(cfg: RunConfig) -> Path | None:
     raise ValueError("measure: source store needs measure.store (or a simulate or ingest section)")
 
 
+def measured_ids(cfg: RunConfig) -> list[int] | None:
+    """The sims the measure section names (``measure.sims``, or for a stream the ``simulate``
+    range), or None: every sim of its map store. Inference uses the same."""
+    sims = cfg.measure.sims or (cfg.simulate.sims if cfg.simulate and cfg.measure.source == "stream" else None)
+    return None if sims is None else list(sims.ids())
+
+
 def measured_ensemble(cfg: RunConfig):
     """The ensemble the measure section measures: a map store, or the generator streamed."""
-    path = measured_store(cfg)
+    path, ids = measured_store(cfg), measured_ids(cfg)
     if path is not None:
-        return MapStore(path, cfg.measure.sims.ids() if cfg.measure.sims else None)
-    sims = cfg.measure.sims or (cfg.simulate.sims if cfg.simulate else None)
-    if sims is None:
+        return MapStore(path, ids)
+    if ids is None:
         raise ValueError("measure: source stream needs measure.sims (or a simulate section)")
-    return generated(cfg, sims.ids())
+    return generated(cfg, ids)
 
 
 def prepared_ensembles(cfg: RunConfig) -> dict:
@@ -133,10 +139,14 @@ def report_dir(cfg: RunConfig) -> Path:
 
 
 def resolved_path(cfg: RunConfig) -> Path:
-    """Where a run writes its resolved config: beside its results (``<results>.config.yaml``),
-    else beside its first map store."""
-    first = (cfg.measure.results if cfg.measure is not None else
-             cfg.simulate.store if cfg.simulate is not None else next(iter(cfg.ingest.stores.values())))
+    """Where a run writes its resolved config: beside its results, one per group
+    (``<results>.<group>.config.yaml``), else beside its first map store
+    (``<store>.config.yaml``); ValueError for a config with nothing to run."""
+    if cfg.measure is not None:
+        return Path(cfg.measure.results).with_name(f"{Path(cfg.measure.results).stem}.{cfg.measure.group}.config.yaml")
+    if cfg.simulate is None and cfg.ingest is None:
+        raise ValueError("the config has no simulate, ingest or measure section: nothing to run")
+    first = cfg.simulate.store if cfg.simulate is not None else next(iter(cfg.ingest.stores.values()))
     return Path(first).with_name(f"{Path(first).stem}.config.yaml")
 
 
@@ -204,12 +214,13 @@ def _result_tasks(cfg: RunConfig, executor) -> list:
                            chunk_size=m.chunk_size, executor=executor, config=recorded(cfg, "generator", "measure"))()
 
         out.append(Task("measure", f"{m.results}/{group}", measure))
-    options = cfg.infer.model_dump()
+    options = {**cfg.infer.model_dump(), "sims": measured_ids(cfg)}
     for group in ensembles:
+        chosen = options if group == m.group else {**options, "sims": None}
         out.append(Task("infer", f"{m.results}/{group}",
-                        _said("inferred", pipeline.infer, m.results, group, **options,
+                        _said("inferred", pipeline.infer, m.results, group, **chosen,
                               config=recorded(cfg, "generator", "measure", "infer")),
-                        lambda group=group: pipeline.inference_current(m.results, group, options)))
+                        lambda group=group, chosen=chosen: pipeline.inference_current(m.results, group, chosen)))
     maps = spectra_maps(cfg)
 
     def mask():

@@ -128,28 +128,29 @@ class PreparedEnsemble:
         used = maps.i if c.spin == 0 else maps.q
         if used is not None and check_nside(np.asarray(used).size, "the maps") != maps.nside:
             raise ValueError(f"maps of Nside {maps.nside} hold {np.asarray(used).size} pixels")
-        return analyse_spin(maps.i, maps.q, maps.u, c.spin, c.ell_max, c.niter, c.nthreads)
+        return analyse_spin(maps.i, maps.q, maps.u, c.spin, c.ell_max, c.niter, c.nthreads, where=_maps_name(maps))
 
     def prepare(self, maps: StokesMaps, alms: np.ndarray | None = None) -> np.ndarray:
         """The prepared map ``(nf, npix_out)`` of ``maps`` read from the source (their beam of
         the field, else the simulations'); alms: their :meth:`analysis`, if made already."""
-        beam = maps.i_beam if self.config.field == "T" else maps.beam
-        return self.prepare_analysis(self.analysis(maps) if alms is None else alms, maps.nside, beam)
+        beam, name = (maps.i_beam, None) if self.config.field == "T" else (maps.beam, maps.attrs.get("beam"))
+        return self.prepare_analysis(self.analysis(maps) if alms is None else alms, maps.nside, beam, name)
 
-    def prepare_analysis(self, alms: np.ndarray, nside_in: int, beam: np.ndarray | None = None) -> np.ndarray:
+    def prepare_analysis(self, alms: np.ndarray, nside_in: int, beam: np.ndarray | None = None,
+                         beam_name: str | None = None) -> np.ndarray:
         """The prepared map ``(nf, npix_out)`` from the :meth:`analysis` ``alms`` of
-        Nside-``nside_in`` maps of beam ``beam`` (None: the simulations')."""
+        Nside-``nside_in`` maps of beam ``beam`` named ``beam_name`` (None: the simulations')."""
         c = self.config
-        return prepare_alm(field_alm(alms, c.field), transfer(self._beam(beam), nside_in, c), c.nside_out,
+        beam, beam_name = (beam, beam_name or "beam_in") if beam is not None else self._sim_beams()
+        return prepare_alm(field_alm(alms, c.field), transfer(beam, nside_in, c, beam_name), c.nside_out,
                            nthreads=c.nthreads, second_derivatives=c.second_derivatives)
 
-    def _beam(self, beam: np.ndarray | None) -> np.ndarray:
-        """``beam``, or the simulations' beam of the field (read once)."""
-        if beam is not None:
-            return beam
+    def _sim_beams(self) -> tuple[np.ndarray, str]:
+        """The simulations' beam of the field and its name (E, B: the source's ``beam`` attr), read once."""
         if self._sim_beam is None:
-            self._sim_beam = (self.source.simulation_intensity_beam() if self.config.field == "T"
-                              else self.source.simulation_beam())
+            self._sim_beam = ((self.source.simulation_intensity_beam(), f"the intensity beam of {self.source.name}")
+                              if self.config.field == "T" else
+                              (self.source.simulation_beam(), self.source.attrs().get("beam", "beam_in")))
         return self._sim_beam
 
     def observed(self) -> tuple[np.ndarray, dict]:
@@ -169,6 +170,13 @@ class PreparedEnsemble:
         for k, sim in enumerate(ids):
             out[k] = self.draw(sim)
         return out
+
+
+def _maps_name(maps: StokesMaps) -> str:
+    """The files of ``maps`` (and their simulation id) as errors name them."""
+    files = maps.attrs.get("files") or ([maps.attrs["file"]] if "file" in maps.attrs else [])
+    name = ", ".join(map(str, files)) or "maps"
+    return name if maps.attrs.get("sim") is None else f"simulation {maps.attrs['sim']} ({name})"
 
 
 class SyntheticSource(Source):

@@ -299,6 +299,17 @@ for _stat in (
     register(_stat)
 
 
+NU_TOLERANCE = 1e-9
+"""How far beyond its ends a range of thresholds still takes one: thresholds made by
+``linspace`` miss round numbers by rounding (1.2000000000000002)."""
+
+
+def nu_window(lo: float | None, hi: float | None) -> slice:
+    """The label slice of the thresholds in [lo, hi] (either end None: open), ends included
+    within :data:`NU_TOLERANCE`."""
+    return slice(None if lo is None else lo - NU_TOLERANCE, None if hi is None else hi + NU_TOLERANCE)
+
+
 @dataclass(frozen=True)
 class Thresholds:
     """Threshold bins: centres ``nu`` (strictly increasing, in units of the field's std) and

@@ -43,7 +43,7 @@ import numpy as np
 import xarray as xr
 import zarr
 
-from .conventions import ADDED_ATTRS, GROUP_NAME, PROVENANCE_KEYS, digest, jsonable
+from .conventions import ADDED_ATTRS, PROVENANCE_KEYS, digest, jsonable
 
 
 class StoreMismatch(ValueError):
@@ -73,12 +73,52 @@ def _holder(lock: Path) -> str:
         since = datetime.fromtimestamp(lock.stat().st_mtime, timezone.utc).isoformat(timespec="seconds")
     except OSError:
         return "another process"
+    if (pid, host) == ("?", "?"):
+        return f"a process that has not yet recorded itself in the lock (since {since})"
     return f"pid {pid} on host {host} since {since}"
+
+
+def lock_holder(path) -> str | None:
+    """Who holds the write lock of the store at ``path`` (:func:`_holder`), or None if no lock
+    file exists (a lock of a dead writer is reported too: only a writer can tell it is stale)."""
+    lock = lock_path(path)
+    return _holder(lock) if lock.exists() else None
 
 
 EXITING_WAIT = 10.0
 """Seconds a writer waits for a lock holder of this host that was killed and is still exiting
 (a zombie, not yet reaped: it writes nothing more, but its pid still looks alive)."""
+
+
+EMPTY_MARKER_AGE = 2.0
+"""Seconds after which an empty lock marker is stale: a writer writes its pid into the marker
+as soon as it creates it, so one that stays empty was killed in between."""
+
+
+def _empty_marker(lock: Path) -> os.stat_result | None:
+    """The stat of the lock's marker if it is empty (None if it holds a record or is gone)."""
+    try:
+        marker = os.lstat(lock)
+    except OSError:
+        return None
+    return marker if marker.st_size == 0 else None
+
+
+def _break_empty_marker(lock: Path, marker: os.stat_result) -> None:
+    """Remove the empty marker ``marker`` of ``lock``, unless another writer replaced it since:
+    it is moved aside (atomic), and put back if what was moved is not that marker."""
+    aside = lock.with_name(f"{lock.name}.stale-{os.getpid()}-{uuid.uuid4().hex}")
+    try:
+        os.rename(lock, aside)
+    except FileNotFoundError:
+        return
+    moved = os.lstat(aside)
+    if (moved.st_ino, moved.st_dev) != (marker.st_ino, marker.st_dev):
+        try:
+            os.link(aside, lock)  # a live writer's marker: back in place (unless a third one took the path)
+        except FileExistsError:
+            pass
+    os.unlink(aside)
 
 
 def _exiting(lock: Path) -> bool:
@@ -116,7 +156,8 @@ def _check_kind(path: Path, kind: str | None) -> None:
 def writing(path, kind: str | None = None) -> Iterator[None]:
     """Hold the store's write lock for the enclosed block; :class:`StoreLocked` at once if
     another live process holds it (a lock of a dead process on this host is taken over, once
-    it is reaped if it is still exiting: :data:`EXITING_WAIT`).
+    it is reaped if it is still exiting: :data:`EXITING_WAIT`; so is an empty one, left by a
+    writer killed as it created it, once it is :data:`EMPTY_MARKER_AGE` old).
     kind: "map" or "result", checked against what is at ``path``. A file-system error that
     names no file is raised again naming the store."""
     from filelock import SoftFileLock, Timeout
@@ -131,7 +172,11 @@ def writing(path, kind: str | None = None) -> Iterator[None]:
             lock.acquire()
             break
         except Timeout:
-            if not (_exiting(lock_file) and time.monotonic() < deadline):
+            empty = _empty_marker(lock_file)
+            if empty is not None and time.time() - empty.st_mtime >= EMPTY_MARKER_AGE:
+                _break_empty_marker(lock_file, empty)
+                continue
+            if not ((empty is not None or _exiting(lock_file)) and time.monotonic() < deadline):
                 raise StoreLocked(f"store {path} is being written by {_holder(lock_file)} ({socket.gethostname()} "
                                   f"is this host); wait, or remove the lock {lock_file} if that process is gone"
                                   ) from None
@@ -145,14 +190,6 @@ def writing(path, kind: str | None = None) -> Iterator[None]:
         raise
     finally:
         lock.release()
-
-
-def check_group_name(group: str) -> None:
-    """ValueError unless ``group`` is a plain name (:data:`ensemble.conventions.GROUP_NAME`)."""
-    import re
-
-    if not re.fullmatch(GROUP_NAME, group):
-        raise ValueError(f"group {group!r}: expected a plain name (letters, digits, _ . + -, not starting with a dot)")
 
 
 def remove_parts(path, group: str, parts) -> None:
@@ -195,12 +232,19 @@ def same_attrs(stored: dict, expect: dict) -> bool:
     return not _differences(stored, expect)
 
 
+HASHED = {"model_cl": "the spectrum of the maps, with their beam and pixel window: the generator's spectrum, "
+                      "fwhm_arcmin, pixwin or lmax",
+          "mask": "the mask's pixels"}
+"""What the hash ``<key>_sha256`` of a setting stands for, for the user who changed it."""
+
+
 def check_attrs(label: str, stored: dict, expect: dict) -> None:
     """StoreMismatch naming the first key of ``expect`` (but the provenance keys) whose
-    stored value differs."""
+    stored value differs (and, for a hash, the settings it stands for)."""
     for key, have, want in _differences(stored, expect)[:1]:
-        raise StoreMismatch(f"{label}: {key} is {have!r} in the store but the run asks for {want!r}; "
-                            "use another store (or group) for other settings")
+        hint = HASHED.get(key.removesuffix("_sha256")) if key.endswith("_sha256") else None
+        raise StoreMismatch(f"{label}: {key}{f' ({hint})' if hint else ''} is {have!r} in the store but the run asks "
+                            f"for {want!r}; use another store (or group) for other settings")
 
 
 def chunk_bounds(n: int, chunk: int) -> list[tuple[int, int]]:
@@ -376,7 +420,8 @@ def open_table(path, group: str | None, template: Callable[[], xr.Dataset], sims
     xarray writes (the table is created empty); attrs: what the table holds, recorded on
     creation and checked on reopening; chunk: sims per chunk (an existing table keeps its
     own). Ids of ``sims`` not yet held are appended in their order (zarr grows the ``sim``
-    arrays).
+    arrays). A table of other attrs is replaced if it holds no sim and no observed map yet,
+    else refused (:class:`StoreMismatch`).
     """
     path = Path(path)
     ids = sim_ids(sims)
@@ -395,9 +440,9 @@ def open_table(path, group: str | None, template: Callable[[], xr.Dataset], sims
     try:
         check_attrs(label, dict(group_node.attrs), attrs)
     except StoreMismatch:
-        if group is None or group_node["complete"][:].any():
+        if group_node["complete"][:].any() or "observed" in group_node:
             raise
-        shutil.rmtree(node)  # nothing measured with the other settings yet: replaced
+        shutil.rmtree(node)  # nothing written with the other settings yet: replaced
         return open_table(path, group, template, sims, chunk=chunk, attrs=attrs, label=label)
     new = ids[~np.isin(ids, group_node["sim"][:])]
     if new.size:

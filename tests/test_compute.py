@@ -88,6 +88,7 @@ def test_cli_reports_mismatch(tmp_path, monkeypatch, capsys):
     other = {**RUN, "generator": {**RUN["generator"], "fwhm_arcmin": 30.0}}
     assert cli.main(["simulate", str(write(tmp_path, other, "other.yaml")), "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert "map store maps.zarr: model_cl_sha256 is" in err and "in the store but the run asks for" in err
+    assert "map store maps.zarr: model_cl_sha256 (the spectrum of the maps" in err
+    assert "in the store but the run asks for" in err
     with pytest.raises(FileNotFoundError, match="no-such.zarr"):
         MapStore(tmp_path / "no-such.zarr")

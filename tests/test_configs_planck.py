@@ -55,7 +55,7 @@ def test_config_runs_end_to_end_on_lookalikes(pipeline, data, tmp_path, monkeypa
     assert numbers["alpha_calibrated_p"] == float(stored.alpha_calibrated_p) and numbers["n_sims"] == 4
     assert numbers["gamma"] > 0 and "D_noise_median_sims" in numbers
     assert f"report: {pipeline}-results-report/{group}/report.html" in out
-    assert config.load_config(f"{pipeline}-results.config.yaml") == cfg  # the resolved config, beside the results
+    assert config.load_config(f"{pipeline}-results.{group}.config.yaml") == cfg  # the resolved config
 
 
 def test_unset_data_variable_is_named(monkeypatch, capsys):
@@ -63,3 +63,10 @@ def test_unset_data_variable_is_named(monkeypatch, capsys):
     assert cli.main(["config", "check", str(CONFIGS / "planck_pr3_smica.yaml")]) == 2
     err = capsys.readouterr().err
     assert "source.data_dir: environment variable PLANCK_PR3 is not set" in err
+
+
+def test_empty_data_variable_is_named(monkeypatch, capsys):
+    monkeypatch.setenv("PLANCK_PR3", "")
+    monkeypatch.setenv("PLANCK_FFP10", "/data/ffp10")
+    assert cli.main(["config", "check", str(CONFIGS / "planck_pr3_smica.yaml")]) == 2
+    assert "source.data_dir: environment variable PLANCK_PR3 is empty" in capsys.readouterr().err

@@ -88,3 +88,17 @@ def test_constant_map(thresholds):
 def test_wrong_map_shape(thresholds):
     with pytest.raises(ValueError, match="field=3"):
         statistics.measure(np.zeros((2, sphere.nside_to_npix(NSIDE))), masks.Footprint.full_sky(NSIDE), thresholds)
+
+
+@pytest.mark.parametrize("args,match", [(["--nside", "0"], "nside must be a power of 2, got 0"),
+                                        (["--nsims", "-2"], "need nsims ≥ 1"),
+                                        (["--pipelines", "foo"], r"--pipelines: unknown \['foo'\]")])
+def test_bad_lookalike_arguments_are_one_line(tmp_path, capsys, args, match):
+    import re
+
+    from ensemble import cli
+
+    assert cli.main(["lookalikes", str(tmp_path / "out"), *args]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and re.search(match, err), err
+    assert not (tmp_path / "out").exists()

@@ -252,3 +252,63 @@ def test_an_absurd_value_is_named_by_its_row(tmp_path, sky, ordering):
         read_qu(path)
     spiked[2, 77] = sky[2].max() * 1e3  # far out, but not absurd
     read_qu(write(tmp_path / "b.fits", spiked, ordering=ordering))
+
+
+@pytest.mark.parametrize("values,unit", [(1e-6, "uK_CMB"), (1.0, "K_CMB"), (0.0, "K_CMB")])
+def test_an_implausible_rms_is_an_error(tmp_path, sky, values, unit):
+    """K values labelled μK (rms 1e-12 K), μK values labelled K (1e6 K) and an empty map."""
+    path = write_healpix_table(tmp_path / "a.fits", dict(zip(IQU, sky * values)), units=unit)
+    rms = "0" if values == 0 else r"[0-9.e+-]+"
+    with pytest.raises(FitsFormatError, match=rf"a\.fits HDU 1 column Q_STOKES: rms {rms} K \(read as {unit}\), "
+                                              r"expected 1e-08–0.1 K"):
+        read_qu(path)
+
+
+@pytest.mark.parametrize("fmt,dtype", [("8A", str), ("C", np.complex64)])
+def test_a_column_of_strings_or_complex_numbers_is_an_error(tmp_path, sky, fmt, dtype):
+    from astropy.io import fits
+
+    path = write(tmp_path / "s.fits", sky)
+    with fits.open(path) as hdul:
+        t = hdul[1]
+        cols = [fits.Column(name=c.name, unit=c.unit, format=fmt if c.name == "Q_STOKES" else c.format,
+                            array=np.asarray(t.data[c.name]).astype(dtype) if c.name == "Q_STOKES" else t.data[c.name])
+                for c in t.columns]
+        table = fits.BinTableHDU.from_columns(cols, header=t.header)
+    fits.HDUList([fits.PrimaryHDU(), table]).writeto(path, overwrite=True)
+    with pytest.raises(FitsFormatError, match=rf"s\.fits HDU 1: column Q_STOKES has format '{fmt}', expected real"):
+        read_qu(path)
+
+
+@pytest.mark.parametrize("key,value", [("NSIDE", "abc"), ("FIRSTPIX", "zero"), ("LASTPIX", "end")])
+def test_a_non_integer_keyword_is_named(tmp_path, sky, key, value):
+    path = write(tmp_path / "k.fits", sky, header={key: value})
+    with pytest.raises(FitsFormatError, match=rf"k\.fits HDU 1: keyword {key} = '{value}', expected an integer"):
+        read_qu(path)
+    if key == "NSIDE":
+        with pytest.raises(FitsFormatError, match=r"k\.fits HDU 1: keyword NSIDE = 'abc'"):
+            healpix_fits.healpix_nside(path)
+
+
+def test_a_gzipped_file_is_named_as_such(tmp_path, sky):
+    import gzip
+
+    path = write(tmp_path / "z.fits", sky)
+    for name in ("z.fits", "z.fits.gz"):
+        (tmp_path / name).write_bytes(gzip.compress(path.read_bytes()) if name == "z.fits" else
+                                      gzip.compress(write(tmp_path / "y.fits", sky).read_bytes()))
+        with pytest.raises(FitsFormatError, match=rf"{name}: gzip-compressed; decompress it \(gunzip\) first"):
+            read_qu(tmp_path / name)
+
+
+def test_truncated_file_gives_no_astropy_warning(tmp_path, sky):
+    import warnings
+
+    data = write(tmp_path / "t.fits", sky).read_bytes()
+    for cut in (len(data) // 2, 3000):
+        (tmp_path / "cut.fits").write_bytes(data[:cut])
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            with pytest.raises(FitsFormatError, match=r"cut\.fits: truncated or corrupted FITS file"):
+                read_qu(tmp_path / "cut.fits")
+        assert [str(w.message) for w in caught] == []

@@ -95,7 +95,7 @@ def test_the_note_reaches_the_simulation_and_the_prepared_observed_map(tmp_path)
     flipped = [files["cmb"][1], files["maps"][0]]
     for path in flipped:
         fits.setval(path, "ORDERING", value="RING", ext=1)
-    source = planck.SmicaSource(d)
+    source = planck.SmicaSource(d, kind="cmb")  # the noise maps are empty (refused)
     ens = source.prepared(PreparationConfig(nside_out=16, fwhm_out_arcmin=SMOOTH_FWHM))
     with pytest.warns(FitsFormatWarning) as caught:
         sim = source.simulation(1)

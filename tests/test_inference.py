@@ -8,7 +8,7 @@ import pytest
 import scipy.stats
 import xarray as xr
 
-from ensemble import beams, generators, inference, masks, statistics
+from ensemble import beams, generators, inference, masks, query, statistics
 
 
 def table(alpha, d, sims=True):
@@ -115,18 +115,65 @@ def test_reduction_is_lazy(small_ensemble):
     xr.testing.assert_identical(out.compute(), eager)
 
 
+def test_a_range_of_thresholds_takes_its_ends_made_by_linspace():
+    """np.linspace(-2, 2, 11) gives 1.2000000000000002 and -1.2: nu_range (-1.2, 1.2) combines
+    all seven thresholds of [-1.2, 1.2], and so does the query --nu -1.2:1.2."""
+    rng = np.random.default_rng(3)
+    nu = np.linspace(-2, 2, 11)
+    assert nu[8] != 1.2
+    sims, obs = table(rng.uniform(0, 1, (20, 11)), rng.uniform(1, 2, 20)), table(rng.uniform(0, 1, 11), 1.5, sims=False)
+    sims, obs = sims.assign_coords(nu=nu), obs.assign_coords(nu=nu)
+    out = inference.infer(obs, sims, nu_range=(-1.2, 1.2), beta=False)
+    expect = inference.combine_thresholds(obs.alpha.isel(nu=slice(2, 9)), sims.alpha.isel(nu=slice(2, 9)))
+    assert float(out.alpha_fisher_p) == float(expect.fisher_p)
+    assert query._select_nu(sims, "nu", query.parse_range("-1.2:1.2"), "-1.2:1.2").sizes["nu"] == 7
+
+
+def test_one_simulation_is_inferred_without_a_beta_fit_or_warnings():
+    """With N = 1 the p-values are 1/2 or 1, the combinations rank two members, and the Beta
+    fit and the correlations are NaN (the likelihood has no maximum), with no warning."""
+    sims, obs = table([[0.5, 0.6, 0.7]], [1.2]), table([0.4, 0.6, 0.8], 1.1, sims=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = inference.infer(obs, sims)
+    np.testing.assert_array_equal(out.alpha.sel(result="p").values, [0.5, 1.0, 1.0])
+    assert float(out.D.sel(result="p")) == 1.0 and float(out.alpha_calibrated_p) in (0.5, 1.0)
+    assert np.isnan(out.beta_a).all() and np.isnan(out.alpha_correlation).all()
+
+
 def test_calibration_uses_the_statistic_tail():
-    """Each simulation's own Fisher statistic takes its p-values in the statistic's tail: for
-    values 1, 2, 3, 3 (two identical thresholds) the leave-one-out p-values are 4/4, 3/4, 2/4,
-    2/4 above and 1/4, 2/4, 4/4, 4/4 below: none of the four reaches a Fisher statistic of 3 above,
-    one below."""
+    """The data and the simulations are ranked pooled, in the statistic's tail: for simulations
+    1, 2, 3, 3 and the data 1.5 (at two identical thresholds) the add-one p-values of (data,
+    sims) are 2/5, 1/5, 3/5, 1, 1 below and 4/5, 1, 3/5, 2/5, 2/5 above, so the data's Fisher
+    statistic is the 2nd largest of the five below and the 4th above."""
     sims = xr.DataArray(np.repeat([[1.0], [2.0], [3.0], [3.0]], 2, axis=1), dims=("sim", "nu"),
                         coords={"nu": [0.0, 1.0]})
-    p_observed = xr.full_like(sims.isel(sim=0, drop=True), np.exp(-0.75))  # Fisher statistic 3
-    upper = inference.combine_thresholds(sims, p_observed, tail="upper")
-    lower = inference.combine_thresholds(sims, p_observed, tail="lower")
-    assert float(upper.fisher_statistic) == pytest.approx(3.0)
-    assert float(upper.calibrated_p) == pytest.approx(1 / 5) and float(lower.calibrated_p) == pytest.approx(2 / 5)
+    observed = xr.full_like(sims.isel(sim=0, drop=True), 1.5)
+    upper = inference.combine_thresholds(observed, sims, tail="upper")
+    lower = inference.combine_thresholds(observed, sims, tail="lower")
+    assert float(lower.fisher_statistic) == pytest.approx(-4 * np.log(0.4))
+    assert float(upper.fisher_statistic) == pytest.approx(-4 * np.log(0.8))
+    assert float(lower.calibrated_p) == pytest.approx(2 / 5) and float(upper.calibrated_p) == pytest.approx(4 / 5)
+
+
+@pytest.mark.parametrize("nsim, nnu", [(3, 5), (5, 9)])
+def test_calibrated_p_is_valid_for_few_simulations(nsim, nnu):
+    """Under the null (data and simulations drawn alike, correlated thresholds) the calibrated
+    p is at most nominal at every level j/(N + 1), within 3 standard errors of 3000 trials (the
+    data's add-one p against the simulations' leave-one-out p gave 0.610 at 0.5 for N = 3)."""
+    rng = np.random.default_rng(8)
+    nu = np.arange(nnu, dtype=float)
+    p = []
+    for _ in range(3000):
+        x = rng.normal(size=(nsim + 1, nnu)) + 0.5 * rng.normal(size=(nsim + 1, 1))
+        sims = xr.DataArray(x[1:], dims=("sim", "nu"), coords={"nu": nu})
+        p.append(float(inference.combine_thresholds(xr.DataArray(x[0], dims="nu", coords={"nu": nu}), sims)
+                       .calibrated_p))
+    p = np.array(p)
+    for j in range(1, nsim + 1):
+        level = j / (nsim + 1)
+        seen = np.mean(p <= level + 1e-12)
+        assert seen <= level + 3 * np.sqrt(level * (1 - level) / p.size), (j, seen)
 
 
 def test_combination_of_a_map_beyond_every_simulation_with_the_exact_estimator():

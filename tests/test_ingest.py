@@ -12,9 +12,10 @@ import xarray as xr
 import yaml
 import zarr
 
-from ensemble import cli, config, lookalike, pipeline, planck, runs
+from ensemble import cli, config, lookalike, masks, pipeline, planck, runs, statistics
 from ensemble.compute import Executor
 from ensemble.ensembles import MapStore
+from ensemble.measurement import MeasurementSpec
 from ensemble.prepare import prepare_e
 
 from .kill import run_and_kill, wait_for_complete
@@ -207,6 +208,9 @@ def test_unreadable_file_fails_by_name_or_is_skipped(tmp_path, datadir, capsys):
     assert "1 simulation(s) could not be read" in err and f"sim 7: FitsFormatError: {bad}" in err and "truncated" in err
     ensemble = MapStore(path)  # the readable ones; sim 7 is recorded as failed, not a gap
     assert ensemble.sims.tolist() == [s for s in PAIRS if s != 7] and ensemble.failed == [7]
+    spec = MeasurementSpec(masks.Footprint.full_sky(ensemble.nside), statistics.Thresholds.uniform(-1, 1, 5))
+    with pytest.warns(pipeline.IngestWarning, match=r"1 sims whose files could not be read are left out \(ids \[7\]"):
+        pipeline.measure(ensemble, tmp_path / "results.zarr", spec)
     cfg["ingest"]["skip_bad_files"] = True
     assert cli.main(["ingest", write_config(tmp_path / "b.yaml", cfg), "--quiet"]) == 0
     out = capsys.readouterr()
@@ -219,6 +223,28 @@ def test_unreadable_file_fails_by_name_or_is_skipped(tmp_path, datadir, capsys):
     assert MapStore(path).sims.tolist() == PAIRS and zarr.open_group(path, mode="r").attrs["failed_sims"] == {}
 
 
+def test_an_observed_file_changed_since_the_store_was_made_is_refused(tmp_path, datadir, capsys):
+    """The observed map is prepared again when its file's size or time changed and compared
+    with the stored one: a file rewritten in place (here Q and U doubled) would leave the store
+    mixed."""
+    from astropy.io import fits
+
+    data = tmp_path / "data"
+    shutil.copytree(datadir, data)
+    cfg = write_config(tmp_path / "a.yaml", run_config(data, {"cmb+noise": tmp_path / "maps.zarr"}))
+    assert cli.main(["ingest", cfg, "--quiet"]) == 0
+    assert cli.main(["ingest", cfg, "--quiet"]) == 0  # unchanged: nothing to do
+    observed = next(data.glob("COM_CMB_IQU-smica_*_full.fits"))
+    os.utime(observed)  # touched, not changed: the same map, accepted
+    assert cli.main(["ingest", cfg, "--quiet"]) == 0
+    with fits.open(observed, mode="update") as hdul:
+        for name in ("Q_STOKES", "U_STOKES"):
+            hdul[1].data[name] *= 2
+    assert cli.main(["ingest", cfg, "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert f"its observed map is not the one {observed} gives now" in err and len(err.strip().splitlines()) == 1
+
+
 def test_config_errors_name_the_file_and_field(tmp_path, datadir):
     good = run_config(datadir, {"cmb+noise": tmp_path / "m.zarr"})
     invalid = [
@@ -226,6 +252,8 @@ def test_config_errors_name_the_file_and_field(tmp_path, datadir):
         ({"ingest": {**good["ingest"], "preparation": {"nside_out": 32, "lmax": 500}}}, "ingest.preparation"),
         ({"source": {**good["source"], "kind": "cmb"}}, "source.kind"),
         ({"source": {"name": "nope"}}, "source: .*unknown source 'nope'"),
+        ({"ingest": {**good["ingest"], "stores": {"cmb+noise": str(tmp_path / "m.zarr"),
+                                                  "noise": str(tmp_path / "m.zarr")}}}, "a store of its own"),
     ]
     for k, (update, match) in enumerate(invalid):
         path = write_config(tmp_path / f"c{k}.yaml", {**good, **update})

@@ -154,3 +154,26 @@ def test_sums_are_rows_of_one_array_and_a_single_part_is_not_copied(lookalikes):
     single = planck.sum_simulation(parts[:1])
     assert single.q is parts[0].q and single.u is parts[0].u and single.i is parts[0].i
     assert single.attrs == {"files": [str(files["cmb"][0])], "sim": 0, "notes": []}
+
+
+@pytest.mark.parametrize("scale,nan,match", [(100.0, False, r"not a beam transfer function \(b_0 = 100"),
+                                             (1.0, True, r"b_l is not finite at l = 10")])
+def test_a_beam_that_is_not_a_transfer_function_is_named(tmp_path, sky, scale, nan, match):
+    lb = gaussian_beam(5.0, 4 * NSIDE, spin=2) * scale
+    lb[10] = np.nan if nan else lb[10]
+    path = planck.write_component_map(tmp_path / "b.fits", sky, mask=np.ones(sky.shape[1]), beam=(lb, lb))
+    with pytest.raises(ValueError, match=rf"INT_BEAM of .*b\.fits HDU 2 \(BEAMTF\): {match}"):
+        read_component_map(path)
+
+
+@pytest.mark.parametrize("fwhm", ["five", -5.0, float("nan")])
+def test_a_bad_fwhm_is_refused_when_the_source_is_built(tmp_path, fwhm):
+    with pytest.raises(ValueError, match=rf"source smica: fwhm_arcmin = {fwhm!r}, expected a number of arcmin ≥ 0"):
+        planck.SmicaSource(tmp_path, fwhm_arcmin=fwhm)
+
+
+def test_relative_and_absolute_paths_record_the_same_attrs(lookalikes, monkeypatch):
+    d, _ = lookalikes
+    monkeypatch.chdir(d.parent)
+    relative = planck.SmicaSource(d.name, sims_dir=f"../{d.parent.name}/{d.name}").attrs()
+    assert relative == planck.SmicaSource(d).attrs() and relative["observed_file"].startswith(str(d))

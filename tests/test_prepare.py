@@ -123,3 +123,16 @@ def test_bad_inputs_are_errors(qu64):
         prepare_e(bad, u, beam_in=np.ones(400), nside_out=32)
     with pytest.raises(ValueError, match="beam_out_spin"):
         PreparationConfig(beam_out_spin=1)
+
+
+def test_an_lmax_above_what_the_input_nside_holds_is_refused():
+    """Nside-16 maps to Nside 32 (lmax 95 > 47): the cause is named, not the beam's length."""
+    from ensemble.sources import SyntheticSource
+
+    ens = SyntheticSource(nside=16, nsims=1).prepared(PreparationConfig(nside_out=32))
+    with pytest.raises(ValueError, match=r"simulation 0 \(maps\): Nside 16 holds l ≤ 47, but the preparation needs "
+                                         r"lmax 95"):
+        ens.draw(0)
+    q, u = np.random.default_rng(0).standard_normal((2, sphere.nside_to_npix(16)))
+    with pytest.raises(ValueError, match=r"Nside 16 holds l ≤ 47, but the preparation needs lmax 95"):
+        prepare_e(q, u, beam_in=np.ones(96), nside_out=32)

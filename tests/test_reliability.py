@@ -140,6 +140,28 @@ def test_lock_of_a_killed_writer_not_yet_reaped_is_waited_for(tmp_path):
     assert 0.9 < waited < store.EXITING_WAIT
 
 
+def test_empty_lock_of_a_writer_killed_as_it_took_the_lock_is_taken_over(tmp_path):
+    """A writer killed between creating its lock marker and writing its pid into it leaves an
+    empty marker: the next writer takes it over once it is EMPTY_MARKER_AGE old, waiting if it
+    is younger; the error while it is held names no made-up pid."""
+    path = tmp_path / "maps.zarr"
+    lock = store.lock_path(path)
+    lock.touch()
+    old = time.time() - 2 * store.EMPTY_MARKER_AGE
+    os.utime(lock, (old, old))
+    start = time.monotonic()
+    with store.writing(path):
+        assert time.monotonic() - start < 1.0
+    assert not lock.exists()
+    lock.touch()
+    start = time.monotonic()
+    with store.writing(path):
+        waited = time.monotonic() - start
+    assert store.EMPTY_MARKER_AGE - 0.2 < waited < store.EXITING_WAIT
+    lock.touch()
+    assert "not yet recorded itself" in store._holder(lock)
+
+
 def test_kills_swept_over_the_creation_of_a_group(tmp_path, reference):
     """SIGKILL ``ensemble measure`` at times spread over its start (config, store creation,
     the observed map, the first chunks): every rerun completes the results bit-identically."""
@@ -262,6 +284,9 @@ def _with(data, section, **values):
 
 @pytest.mark.parametrize("update, message", [
     (lambda d: _with(d, "measure", group=".."), "measure.group"),
+    (lambda d: _with(d, "measure", group="maps"), "reserved name"),
+    (lambda d: _with(d, "measure", group="zarr.json"), "reserved name"),
+    (lambda d: _with(d, "measure", group="g" * 101), "measure.group"),
     (lambda d: _with(d, "simulate", sims={"start": 0, "stop": 10**11}), "at most"),
     (lambda d: _with(d, "generator", kind="planted", params={"strength": "abc"}), "generator 'planted'"),
     (lambda d: _with(d, "generator", fwhm_arcmin=1e7), "non-finite"),

@@ -6,7 +6,8 @@ import json
 import numpy as np
 import pytest
 
-from ensemble import beams, cli, generators, powerspec, query, report
+from ensemble import beams, cli, generators, pipeline, powerspec, query, report
+from ensemble.ensembles import Generated
 from tests.test_query import GROUP, NSIDE, NSIM, build_store
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -87,3 +88,20 @@ def test_report_of_a_store_without_maps_or_config(reported, tmp_path, capsys):
     code = cli.main(["report", str(results), "--out", str(out), "--maps", str(results.parent / "maps.zarr"),
                      "--galactic-cut", "20", "--quiet"])
     assert code == 2 and "is not the mask of the results" in capsys.readouterr().err
+
+
+def test_report_options_are_checked(reported, tmp_path, capsys):
+    """--maps must exist and hold the observed map the results were measured from; --spectra-sims
+    at least 2."""
+    _, results, _ = reported
+    other = tmp_path / "other.zarr"
+    gen = generators.GaussianSI(generators.toy_spectrum(3 * NSIDE - 1), NSIDE, root_seed=2)
+    pipeline.simulate(Generated(gen, range(4), (gen, 99)), other)
+    cases = [(["--maps", str(tmp_path / "nothing.zarr")], "no such map store"),
+             (["--maps", str(other), "--galactic-cut", "12.7"], "holds another observed map"),
+             (["--maps", str(results.parent / "maps.zarr"), "--galactic-cut", "12.7", "--spectra-sims", "1"],
+              "at least 2")]
+    for extra, message in cases:
+        assert cli.main(["report", str(results), "--out", str(tmp_path / "r"), *extra, "--quiet"]) == 2
+        assert message in capsys.readouterr().err, extra
+

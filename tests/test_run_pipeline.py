@@ -95,6 +95,28 @@ def test_only_and_until_select_steps(tmp_path, capsys):
     assert cli.main(["run", str(config), "--until", "nosuchstep", "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "unknown step 'nosuchstep'; steps: simulate, ingest, measure, infer, spectra, report" in err
+    assert cli.main(["run", str(config), "--until", "measure", "--only", "infer"]) == 2
+    assert "give one of them" in capsys.readouterr().err
+    stream = write_config(tmp_path, {**RUN, "measure": {**RUN["measure"], "source": "stream"}}, "stream.yaml")
+    assert cli.main(["run", str(stream), "--only", "spectra"]) == 2
+    assert "this config has no spectra step" in capsys.readouterr().err
+
+
+def test_inference_uses_the_sims_the_config_names(tmp_path):
+    """A group that holds more sims than a later config names is inferred on the named ones
+    (and re-inferred when they change), not on all it holds."""
+    stream = {**RUN, "simulate": {**RUN["simulate"], "sims": {"start": 0, "stop": 24}},
+              "measure": {**RUN["measure"], "source": "stream"}}
+    assert cli.main(["run", str(write_config(tmp_path, stream)), "--until", "infer", "--quiet"]) == 0
+    fewer = {**stream, "measure": {**stream["measure"], "sims": {"start": 0, "stop": 16}}}
+    assert cli.main(["run", str(write_config(tmp_path, fewer, "fewer.yaml")), "--until", "infer", "--quiet"]) == 0
+    held = query.open_part(tmp_path / "results.zarr", "cut", "inference")
+    sims = query.open_part(tmp_path / "results.zarr", "cut", "sims").sel(sim=range(16))
+    assert int(held.nsim) == 16 and held.attrs["infer_sims"].startswith("16 ids")
+    below = (sims.alpha <= query.open_part(tmp_path / "results.zarr", "cut", "observed").alpha).sum("sim")
+    np.testing.assert_allclose(held.alpha.sel(result="p").values, (below.values + 1) / 17)
+    assert cli.main(["infer", str(tmp_path / "run.yaml"), "--quiet"]) == 0
+    assert int(query.open_part(tmp_path / "results.zarr", "cut", "inference").nsim) == 24
 
 
 def test_invalid_config_fails_before_any_work(tmp_path, capsys):
@@ -107,6 +129,27 @@ def test_invalid_config_fails_before_any_work(tmp_path, capsys):
         err = capsys.readouterr().err
         assert "measure.thresholds.num: Input should be greater than or equal to 1" in err, err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.yaml"]
+    (tmp_path / "broken.yaml").write_text("measure:\n  results: [a\n  group: x\n")
+    assert cli.main(["config", "check", str(tmp_path / "broken.yaml")]) == 2
+    assert "not valid YAML at line 3, column 8" in capsys.readouterr().err
+    assert cli.main(["demo", str(tmp_path / "broken.yaml")]) == 2
+    assert "is a file; give a folder" in capsys.readouterr().err
+    (tmp_path / "empty.yaml").write_text("")
+    assert cli.main(["run", str(tmp_path / "empty.yaml")]) == 2
+    assert "nothing to run" in capsys.readouterr().err
+
+
+def test_a_refused_run_leaves_the_resolved_config_of_the_last_one(tmp_path, capsys):
+    config = run_config(tmp_path)
+    assert cli.main(["run", str(config), "--until", "measure", "--quiet"]) == 0
+    resolved = tmp_path / "results.cut.config.yaml"
+    kept = resolved.read_text()
+    changed = yaml.safe_load(config.read_text())
+    changed["measure"]["thresholds"]["num"] = 11
+    other = tmp_path / "changed.yaml"
+    other.write_text(yaml.safe_dump(changed))
+    assert cli.main(["run", str(other), "--until", "measure", "--quiet"]) == 2
+    assert "for other settings" in capsys.readouterr().err and resolved.read_text() == kept
 
 
 def test_config_check_show_and_schema(tmp_path, capsys):

@@ -151,9 +151,16 @@ def test_every_parameter_of_the_maps_is_checked_on_append(tmp_path, settings, ke
     path = tmp_path / "maps.zarr"
     build(path, range(8))
     other = spectra.gaussian_si(nside=NSIDE, **{"fwhm_arcmin": 30.0, "root_seed": 11, **settings})
-    with pytest.raises(store.StoreMismatch, match=rf"map store {path}: {key} is .* in the store but the run asks"):
+    with pytest.raises(store.StoreMismatch, match=rf"map store {path}: {key}( \(.*\))? is .* in the store but the run"):
         build(path, range(16), gen=other)
     assert zarr.open_group(path)["sim"].shape == (8,), "nothing appended"
+
+
+def test_a_changed_hash_names_the_settings_it_stands_for(tmp_path):
+    path = tmp_path / "maps.zarr"
+    build(path, range(8))
+    with pytest.raises(store.StoreMismatch, match=r"model_cl_sha256 \(the spectrum of the maps, .*fwhm_arcmin"):
+        build(path, range(8), gen=spectra.gaussian_si(nside=NSIDE, fwhm_arcmin=45.0, root_seed=11))
 
 
 def test_lost_observed_map_is_rewritten_and_another_one_refused(tmp_path):
@@ -172,6 +179,35 @@ def test_lost_observed_map_is_rewritten_and_another_one_refused(tmp_path):
     assert store.observed_map(path) is not None and zarr.open_array(path / "observed").compressors == ()
     with pytest.raises(store.StoreMismatch, match="another observed map"):
         build(path, range(8), observed=(planted(), 1))
+
+
+def test_a_map_store_holding_nothing_yet_is_replaced_by_a_run_of_other_settings(tmp_path):
+    """A first run that failed before writing anything (an observed file without a beam) does
+    not tie the store to its settings; once it holds an observed map, other settings are refused."""
+    path = tmp_path / "maps.zarr"
+    template = partial(store.map_template, NSIDE, "K")
+
+    def reopen(beam):
+        return store.open_table(path, None, template, range(4), chunk=1, attrs={"beam": beam}, label="map store")
+
+    with store.writing(path):
+        reopen("none given")
+        assert reopen("5 arcmin").sims.tolist() == [0, 1, 2, 3]
+        assert zarr.open_group(path).attrs["beam"] == "5 arcmin"
+        store.write_observed_map(path, np.zeros((3, 12 * NSIDE**2)), {})
+        with pytest.raises(store.StoreMismatch, match="beam"):
+            reopen("60 arcmin")
+
+
+def test_a_map_store_still_being_written_is_named_as_such(tmp_path):
+    path = tmp_path / "maps.zarr"
+    template = partial(store.map_template, NSIDE, "K")
+    with store.writing(path):
+        store.open_table(path, None, template, range(4), chunk=1, attrs={}, label="map store")
+        with pytest.raises(ValueError, match=r"4 sims are not written .* being written by pid \d+ on host"):
+            MapStore(path)
+    with pytest.raises(ValueError, match="rerun the command that builds it"):
+        MapStore(path)
 
 
 SLOW_BUILD = """
