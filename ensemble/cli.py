@@ -187,6 +187,7 @@ def _infer(args) -> int:
 def _report(args) -> int:
     from . import masks, pipeline, query, runs
     from .config import ReportConfig, dump_config
+    from .ensembles import MapStore
 
     cfg, results, group = _results_target(args)
     group = query.resolve_group(results, group)
@@ -199,8 +200,8 @@ def _report(args) -> int:
         footprint = None if args.galactic_cut is None else masks.Footprint(
             masks.galactic_cut(nside, args.galactic_cut), name=f"|b|>{args.galactic_cut:g}")
         maps = args.maps
-    if args.maps is not None and not Path(args.maps).exists():
-        raise ValueError(f"--maps {args.maps}: no such map store")
+    if args.maps is not None:
+        MapStore(args.maps)  # a map store, or one line saying what it is
     maps = Path(maps) if maps is not None and Path(maps).exists() else None
     out = Path(args.out or (runs.report_dir(cfg) if cfg else Path(results).with_name(f"{Path(results).stem}-report")
                             / group))

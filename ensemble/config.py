@@ -199,6 +199,12 @@ class MeasureConfig(_Model):
         check_group_name(group)
         return group
 
+    @model_validator(mode="after")
+    def _noise_group(self):
+        if self.noise_store is not None:
+            check_group_name(self.noise_group)
+        return self
+
     @property
     def noise_group(self) -> str:
         return f"{self.group}-noise"
@@ -385,10 +391,11 @@ def _expand(value, where: str):
 
     def substitute(match):
         name, default = match.groups()
-        if not os.environ.get(name) and default is None:
+        given = os.environ.get(name, "").strip()
+        if not given and default is None:
             state = "empty" if name in os.environ else "not set"
             raise ValueError(f"  {where}: environment variable {name} is {state}")
-        return os.environ.get(name) or default
+        return given or default
 
     return _VARIABLE.sub(substitute, value)
 

@@ -41,7 +41,7 @@ def check_group_name(group: str) -> None:
     if not re.fullmatch(GROUP_NAME, group):
         raise ValueError(f"group {group!r}: expected a plain name (up to 100 letters, digits, _ . + -, not starting "
                          "with a dot)")
-    if group in RESERVED_GROUPS:
+    if group.lower() in RESERVED_GROUPS:  # (file systems that ignore case)
         raise ValueError(f"group {group!r}: a reserved name (what a store holds at its root: "
                          f"{', '.join(RESERVED_GROUPS)}); choose another")
 

@@ -115,7 +115,7 @@ class MapStore:
 
     def attrs(self) -> dict:
         return {k: v for k, v in self._attrs.items()
-                if k not in (*PROVENANCE_KEYS, "chunk_size", "failed_sims", "notes")}
+                if k not in (*PROVENANCE_KEYS, "chunk_size", "failed_sims", "notes", "inputs")}
 
     def draw_batch(self, ids, dtype=np.float32) -> np.ndarray:
         """Maps of ``ids`` ``(n, 3, npix)`` as stored (float32), in ``dtype``."""

@@ -18,6 +18,7 @@ from typing import ClassVar
 import numpy as np
 
 from . import sphere
+from .conventions import digest
 from .beams import check_beam, check_fwhm
 from .healpix_fits import healpix_nside, open_fits, read_healpix, unit_factor
 from .planck import (KINDS, Q_NAMES, U_NAMES, StokesMaps, _gaussian, _gaussian_name, _polcconv, absolute, kind_parts,
@@ -180,6 +181,9 @@ class FilesSource(Source):
                                     f"{[self.patterns[p] for p in self.parts_read]}")
         return np.array(sorted(ids), dtype=np.int64)
 
+    def simulation_files(self, sim: int) -> list[Path]:
+        return [self.files[part][sim] for part in self.parts_read if sim in self.files[part]]
+
     def simulation(self, sim: int) -> StokesMaps:
         parts = []
         for part in self.parts_read:
@@ -200,7 +204,8 @@ class FilesSource(Source):
         return {**super().attrs(), "sim_kind": self.kind, "observed_file": str(self.observed_file),
                 "patterns": [str(self.data_dir / self.patterns[p]) for p in self.parts_read], "hdu": self.hdu,
                 "columns": self.columns, "ordering": self.ordering, "units_in": self.units,
-                "polcconv": self.polcconv, "beam": self._beam_name(), "allow_unseen": self.allow_unseen}
+                "polcconv": self.polcconv, "beam": self._beam_name(), "allow_unseen": self.allow_unseen,
+                **({} if self._file_beam is None else {"beam_sha256": digest(self._file_beam)})}
 
 
 def _position(value) -> bool:

@@ -177,6 +177,8 @@ def combine_thresholds(observed: xr.DataArray, sims: xr.DataArray, *, tail: str 
     sign = 1.0 if tail == "lower" else -1.0
     pooled = sign * np.concatenate([np.asarray(observed.transpose("nu").values, np.float64)[None],
                                     np.asarray(sims.transpose("sim", "nu").values, np.float64)])
+    if not np.isfinite(pooled).all():
+        raise ValueError(f"{sims.name}: cannot combine thresholds with non-finite values (data or simulations)")
     fisher = -2.0 * np.log(_pooled_p(pooled)).sum(axis=1)
     fisher_p = float(scipy.stats.combine_pvalues(_pooled_p(pooled)[0], method="fisher").pvalue)
     calibrated = np.sum(fisher >= fisher[0]) / fisher.size

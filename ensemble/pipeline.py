@@ -267,6 +267,7 @@ def infer(results, group: str | None = None, *, estimator: str = "add-one", limi
         raise ValueError(f"nu range [{nu_range[0]:g}, {nu_range[1]:g}] holds no threshold of {results}/{group} "
                          f"(thresholds {nu[0]:g}..{nu[-1]:g}); nothing was written")
     ds = inference.infer(observed, sims, **options).load()
+    ds = ds.assign_coords(sim_id=("sim_id", sims.sim.values, {"long_name": "the simulations compared with"}))
     attrs = {(f"results_{k}" if k in PROVENANCE_KEYS else k): v for k, v in sims.attrs.items()}
     attrs.update({f"observed_{k}": v for k, v in observed.attrs.items()
                   if k not in PROVENANCE_KEYS and sims.attrs.get(k) != v})
@@ -327,6 +328,8 @@ class StoreReport:
     bad: dict[int, str] = field(default_factory=dict)
     unavailable: list[int] = field(default_factory=list)
     notes: dict[int, list[str]] = field(default_factory=dict)
+    inputs: dict[str, list] = field(default_factory=dict)
+    """``{sim: [[size, mtime_ns] of each file]}`` of the sims to prepare, taken when the store was opened."""
 
 
 def _read(ensemble, sim: int):
@@ -466,9 +469,26 @@ def ingest(ensembles: dict, stores: dict, sims=None, *, skip_bad_files: bool = F
     return out
 
 
+def _input_stats(ensemble, sims) -> dict[str, list]:
+    """``{sim: [[size, mtime_ns] of each file]}`` of the files the source reads ``sims`` from
+    (:meth:`~ensemble.sources.Source.simulation_files`); sims of unknown or unreadable files are
+    left out."""
+    out = {}
+    for sim in np.asarray(sims, dtype=np.int64).tolist():
+        try:
+            stats = [Path(p).stat() for p in ensemble.source.simulation_files(sim)]
+        except (KeyError, OSError):
+            continue
+        if stats:
+            out[str(sim)] = [[s.st_size, s.st_mtime_ns] for s in stats]
+    return out
+
+
 def _open_ingested(kind: str, path: Path, ensemble, sims, config: dict | None) -> tuple[StoreReport, dict]:
     """Open (or create) the map store of ``kind`` for the ids of ``sims`` its source offers;
-    its report and the sims still to write, ``{sim: (the store's Chunks, position)}``."""
+    its report and the sims still to write, ``{sim: (the store's Chunks, position)}``: those not
+    written, and those whose files changed since they were (marked not written first, so that
+    a kill cannot leave them half rewritten)."""
     checked = {**ensemble.attrs(), "sim_kind": ensemble.kind or kind}  # before the listing of the simulations
     offered = np.asarray(ensemble.sims, dtype=np.int64)
     wanted = offered if sims is None else store.sim_ids(sims)
@@ -478,9 +498,18 @@ def _open_ingested(kind: str, path: Path, ensemble, sims, config: dict | None) -
                              attrs={**checked, "chunk_size": 1, **provenance_attrs(config)},
                              label=f"map store {path}")
     store.set_attrs(path, {**ensemble.source.listing(), "unavailable_sims": unavailable.tolist()})
+    recorded = store.read_attrs(path).get("inputs", {})
+    changed = [int(s) for s, stats in _input_stats(ensemble, table.sims[table.complete]).items()
+               if recorded.get(s, stats) != stats]
+    if changed:
+        warnings.warn(f"map store {path}: the files of {len(changed)} sims changed since they were prepared (ids "
+                      f"{changed[:10]}{', …' if len(changed) > 10 else ''}): they are prepared again", IngestWarning,
+                      stacklevel=3)
+        table = store.unmark(path, None, changed)
     chunks = table.chunks()
     todo = {int(s): (chunks, int(p)) for p, s in enumerate(table.sims) if not table.complete[p]}
-    return StoreReport(kind, path, unavailable=unavailable.tolist()), todo
+    report = StoreReport(kind, path, unavailable=unavailable.tolist(), inputs=_input_stats(ensemble, list(todo)))
+    return report, todo
 
 
 def _warn_notes(notes, warned: set) -> None:
@@ -502,8 +531,11 @@ def _record_failures(report: StoreReport) -> None:
     written = set(group["sim"][:][complete].tolist())
     earlier = {k: v for k, v in group.attrs.get("failed_sims", {}).items() if int(k) not in written}
     group.attrs["failed_sims"] = {**earlier, **{str(k): v for k, v in report.bad.items()}}
-    if report.notes:
-        group.attrs["notes"] = {**group.attrs.get("notes", {}), **{str(k): v for k, v in report.notes.items()}}
+    prepared = {str(k) for k in report.prepared}
+    notes = {k: v for k, v in group.attrs.get("notes", {}).items() if k not in prepared}  # a redone sim's are new
+    group.attrs["notes"] = {**notes, **{str(k): v for k, v in report.notes.items()}}
+    group.attrs["inputs"] = {**group.attrs.get("inputs", {}), **{k: report.inputs[k] for k in prepared
+                                                                  if k in report.inputs}}
     report.held = len(written)
     report.prepared.sort()
 

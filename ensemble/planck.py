@@ -364,6 +364,9 @@ class PlanckSource(Source):
                              f"map {self.observed_path()} has Nside {self._observed_nside()}")
         return maps
 
+    def simulation_files(self, sim: int) -> list[Path]:
+        return self.ffp10.paths(sim)
+
     def simulation_beam(self) -> np.ndarray:
         """The observed map's beam, read from its beam HDU alone (or the Gaussian of ``fwhm_arcmin``)."""
         if self.fwhm_arcmin is not None:

@@ -234,6 +234,8 @@ def write_report(results, group: str | None, out, *, spectra: xr.Dataset | None 
     result = query.open_part(results, group, "inference").load()
     observed = query.open_part(results, group, "observed").load()
     sims = query.open_part(results, group, "sims")
+    if "sim_id" in result.coords:  # the sims the inference compared with
+        sims = sims.sel(sim=result.sim_id.values)
     inference.require_complete(sims)
     sims = sims[[s.name for s in statistics.inferred() if s.name in sims.data_vars]].load()
     out = Path(out)

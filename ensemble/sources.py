@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import warnings
 from importlib.metadata import entry_points
+from pathlib import Path
 from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
@@ -63,6 +64,11 @@ class Source:
     def simulation(self, sim: int) -> StokesMaps:
         """Q, U of simulation ``sim`` (``beam`` may be None: then :meth:`simulation_beam` applies)."""
         raise NotImplementedError
+
+    def simulation_files(self, sim: int) -> list[Path]:
+        """The files simulation ``sim`` is read from: ingest records their size and time and
+        prepares the sim again when one changes (default: none known, never redone)."""
+        return []
 
     def simulation_beam(self) -> np.ndarray:
         """Polarization b_l of the simulations (default: the observed map's)."""

@@ -234,7 +234,8 @@ def same_attrs(stored: dict, expect: dict) -> bool:
 
 HASHED = {"model_cl": "the spectrum of the maps, with their beam and pixel window: the generator's spectrum, "
                       "fwhm_arcmin, pixwin or lmax",
-          "mask": "the mask's pixels"}
+          "mask": "the mask's pixels",
+          "beam": "the b_l of the beam file: it changed since the store was made"}
 """What the hash ``<key>_sha256`` of a setting stands for, for the user who changed it."""
 
 
@@ -505,6 +506,16 @@ def observed_map(path) -> tuple[np.ndarray, dict] | None:
     if attrs.get("observed_sha256") != digest(values):
         return None
     return values, attrs
+
+
+def unmark(path, group: str | None, ids) -> Table:
+    """Mark the sims ``ids`` of a table not written (by its writer, holding the lock), so that
+    they are written again; the table reopened."""
+    node = zarr.open_group(path, mode="r+", path=group or "")
+    positions = np.flatnonzero(np.isin(node["sim"][:], np.asarray(ids, dtype=np.int64)))
+    flags = node["complete"]
+    flags.set_coordinate_selection(positions, np.zeros(positions.size, bool))
+    return Table(path, group)
 
 
 def read_attrs(path, group: str | None = None) -> dict:

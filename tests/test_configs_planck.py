@@ -65,8 +65,9 @@ def test_unset_data_variable_is_named(monkeypatch, capsys):
     assert "source.data_dir: environment variable PLANCK_PR3 is not set" in err
 
 
-def test_empty_data_variable_is_named(monkeypatch, capsys):
-    monkeypatch.setenv("PLANCK_PR3", "")
+@pytest.mark.parametrize("value", ["", " "])
+def test_empty_data_variable_is_named(monkeypatch, capsys, value):
+    monkeypatch.setenv("PLANCK_PR3", value)
     monkeypatch.setenv("PLANCK_FFP10", "/data/ffp10")
     assert cli.main(["config", "check", str(CONFIGS / "planck_pr3_smica.yaml")]) == 2
     assert "source.data_dir: environment variable PLANCK_PR3 is empty" in capsys.readouterr().err

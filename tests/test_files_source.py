@@ -7,6 +7,7 @@ import pytest
 import yaml
 
 from ensemble import cli, store
+from ensemble.beams import gaussian_beam
 from ensemble.healpix_fits import write_healpix_table
 from ensemble.lookalike import write_lookalikes
 from ensemble.planck import CMB_PATTERN, NOISE_PATTERN, component_map_name, read_beam, read_qu
@@ -132,3 +133,17 @@ def test_relative_and_absolute_paths_record_the_same_attrs(planck_files, monkeyp
     relative = get_source("files", **{**options, "data_dir": d.name, "beam": {"file": f"../{d.name}/lb.txt",
                                                                                "column": 1}}).attrs()
     assert relative == get_source("files", **options).attrs()
+
+
+def test_a_changed_beam_file_changes_the_attrs_checked_against_a_store(planck_files, tmp_path):
+    """The beam file is recorded by its b_l too: rewritten between two ingests (5' then 30'),
+    the store's check refuses it instead of mixing maps made with two beams."""
+    from ensemble.sources import get_source
+
+    d, options = planck_files
+    beam = tmp_path / "beam.txt"
+    np.savetxt(beam, read_beam(d / options["observed"]).pol_beam)
+    before = get_source("files", **{**options, "beam": {"file": str(beam)}}).attrs()
+    np.savetxt(beam, gaussian_beam(30.0, 64, spin=2))
+    after = get_source("files", **{**options, "beam": {"file": str(beam)}}).attrs()
+    assert before["beam"] == after["beam"] and before["beam_sha256"] != after["beam_sha256"]

@@ -141,6 +141,12 @@ def test_one_simulation_is_inferred_without_a_beta_fit_or_warnings():
     assert np.isnan(out.beta_a).all() and np.isnan(out.alpha_correlation).all()
 
 
+def test_combination_of_non_finite_values_is_refused():
+    sims = xr.DataArray([[1.0, np.nan], [2.0, 3.0]], dims=("sim", "nu"), coords={"nu": [0.0, 1.0]}, name="alpha")
+    with pytest.raises(ValueError, match="alpha: cannot combine thresholds with non-finite values"):
+        inference.combine_thresholds(sims.isel(sim=1, drop=True), sims)
+
+
 def test_calibration_uses_the_statistic_tail():
     """The data and the simulations are ranked pooled, in the statistic's tail: for simulations
     1, 2, 3, 3 and the data 1.5 (at two identical thresholds) the add-one p-values of (data,

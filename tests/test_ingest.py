@@ -245,6 +245,31 @@ def test_an_observed_file_changed_since_the_store_was_made_is_refused(tmp_path, 
     assert f"its observed map is not the one {observed} gives now" in err and len(err.strip().splitlines()) == 1
 
 
+def test_a_sim_whose_file_changed_is_prepared_again(tmp_path, datadir, capsys):
+    """A sim file rewritten after its sim was prepared (a header fixed as a note advised, a
+    file replaced) is prepared again by the next ingest, equal to a fresh ingest of the files."""
+    from astropy.io import fits
+
+    data = tmp_path / "data"
+    shutil.copytree(datadir, data)
+    cfg = write_config(tmp_path / "a.yaml", run_config(data, {"cmb+noise": tmp_path / "maps.zarr"}))
+    assert cli.main(["ingest", cfg, "--quiet"]) == 0
+    changed = data / planck.CMB_PATTERN.format(method="smica", k=PAIRS[1])
+    with fits.open(changed, mode="update") as hdul:
+        for name in ("Q_STOKES", "U_STOKES"):
+            hdul[1].data[name] *= 1.5
+    assert cli.main(["ingest", cfg, "--quiet"]) == 0
+    out = capsys.readouterr()
+    assert "prepared 1 now" in out.out
+    assert f"the files of 1 sims changed since they were prepared (ids [{PAIRS[1]}])" in out.err
+    assert cli.main(["ingest", cfg, "--quiet"]) == 0
+    assert "prepared 0 now" in capsys.readouterr().out
+    fresh = write_config(tmp_path / "b.yaml", run_config(data, {"cmb+noise": tmp_path / "fresh.zarr"}))
+    assert cli.main(["ingest", fresh, "--quiet"]) == 0
+    np.testing.assert_array_equal(open_maps(tmp_path / "maps.zarr").maps.values,
+                                  open_maps(tmp_path / "fresh.zarr").maps.values)
+
+
 def test_config_errors_name_the_file_and_field(tmp_path, datadir):
     good = run_config(datadir, {"cmb+noise": tmp_path / "m.zarr"})
     invalid = [

@@ -97,7 +97,8 @@ def test_report_options_are_checked(reported, tmp_path, capsys):
     other = tmp_path / "other.zarr"
     gen = generators.GaussianSI(generators.toy_spectrum(3 * NSIDE - 1), NSIDE, root_seed=2)
     pipeline.simulate(Generated(gen, range(4), (gen, 99)), other)
-    cases = [(["--maps", str(tmp_path / "nothing.zarr")], "no such map store"),
+    cases = [(["--maps", str(tmp_path / "nothing.zarr")], "not found"),
+             (["--maps", str(results)], "is not a map store"),
              (["--maps", str(other), "--galactic-cut", "12.7"], "holds another observed map"),
              (["--maps", str(results.parent / "maps.zarr"), "--galactic-cut", "12.7", "--spectra-sims", "1"],
               "at least 2")]

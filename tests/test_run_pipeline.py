@@ -113,6 +113,7 @@ def test_inference_uses_the_sims_the_config_names(tmp_path):
     held = query.open_part(tmp_path / "results.zarr", "cut", "inference")
     sims = query.open_part(tmp_path / "results.zarr", "cut", "sims").sel(sim=range(16))
     assert int(held.nsim) == 16 and held.attrs["infer_sims"].startswith("16 ids")
+    assert held.sim_id.values.tolist() == list(range(16))  # what the report's figures show
     below = (sims.alpha <= query.open_part(tmp_path / "results.zarr", "cut", "observed").alpha).sum("sim")
     np.testing.assert_allclose(held.alpha.sel(result="p").values, (below.values + 1) / 17)
     assert cli.main(["infer", str(tmp_path / "run.yaml"), "--quiet"]) == 0
