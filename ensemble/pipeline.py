@@ -340,13 +340,32 @@ def _read(ensemble, sim: int):
         return False, f"{type(exc).__name__}: {exc}"
 
 
-def _ingest_sim(item, ensembles: dict, targets: dict) -> tuple[int, dict, dict]:
+AMPLITUDE = (0.01, 30.0)
+"""The plausible ratios (low, high) of a prepared simulation's rms to its store's observed
+map's: no simulation is 30 times the data, none 100 times weaker but a noise map or a B map
+(which may be far weaker than the data); outside, a unit is probably wrong (mK read as K)."""
+
+
+def _amplitude_note(kind: str, field: str, sim: int, prepared: np.ndarray, reference: float | None) -> list[str]:
+    """A note if the rms of the prepared map ``(nf, npix)`` of sim ``sim`` is not a plausible
+    multiple (:data:`AMPLITUDE`) of its store's observed map's rms ``reference``."""
+    rms = float(np.std(prepared[0], dtype=np.float64))
+    low, high = (0.0 if kind == "noise" or field == "B" else AMPLITUDE[0]), AMPLITUDE[1]
+    if not reference or low <= rms / reference <= high:
+        return []
+    return [f"sim {sim} ({kind}): the rms of its prepared map is {rms / reference:.3g} times the observed map's "
+            f"({rms:.3g} against {reference:.3g}): the units of its files, or of the observed map's, are probably "
+            "wrong"]
+
+
+def _ingest_sim(item, ensembles: dict, targets: dict, references: dict) -> tuple[int, dict, dict]:
     """Prepare simulation ``sim`` for every store of ``targets`` (store → (its Chunks, position)) and
     write it; stores of one kind of simulation (their ensembles' ``kind``, else the store's name;
     e.g. its T, E and B stores) share one read, and a kind whose parts are ingested too is
     summed from them, each file read once and each map analysed once per spin, lmax and niter
     (a sum's alms are the sum of its parts': equal to the analysis of the summed maps to
-    rounding, 1e-16 relative). Returns ``(sim, {store: None or the read error}, {store: the
+    rounding, 1e-16 relative). references: the rms of each store's observed map (a prepared
+    sim far from it is noted). Returns ``(sim, {store: None or the read error}, {store: the
     readers' notes on its files}``)."""
     from .planck import common_nside
 
@@ -378,6 +397,7 @@ def _ingest_sim(item, ensembles: dict, targets: dict) -> tuple[int, dict, dict]:
         prepared = (ensemble.prepare(parts[0], alms[0]) if len(parts) == 1
                     else ensemble.prepare_analysis(sum(alms[1:], alms[0]), common_nside(parts)))
         del parts, alms
+        notes[kind] += _amplitude_note(kind_of[kind], ensemble.config.field, sim, prepared, references.get(kind))
         wanted = {p for k in order[i + 1:] for p in needs[k] if (p, ensembles[k].analysis_key) not in analysed}
         for p in [p for p, (ok, maps) in read.items() if ok and maps.q is not None and p not in wanted]:
             read[p] = True, replace(read[p][1], q=None, u=None, i=None, bad=None)  # no later store analyses it
@@ -442,7 +462,9 @@ def ingest(ensembles: dict, stores: dict, sims=None, *, skip_bad_files: bool = F
         ids = sorted(set().union(*(t.keys() for t in targets.values())))
         items = [(sim, [k for k in stores if sim in targets[k]]) for sim in ids]
         try:
-            for sim, status, notes in executor.map(_ingest_sim, items, shared, targets, label="ingest"):
+            references = {k: float(np.std(observed[0][0], dtype=np.float64))
+                          for k, observed in held.items() if observed}
+            for sim, status, notes in executor.map(_ingest_sim, items, shared, targets, references, label="ingest"):
                 _warn_notes([n for kind_notes in notes.values() for n in kind_notes], warned)
                 for kind, error in status.items():
                     if error is None:

@@ -270,6 +270,25 @@ def test_a_sim_whose_file_changed_is_prepared_again(tmp_path, datadir, capsys):
                                   open_maps(tmp_path / "fresh.zarr").maps.values)
 
 
+def test_a_sim_of_an_implausible_amplitude_is_noted(tmp_path, datadir, capsys):
+    """A CMB file in mK labelled K_CMB passes every check of its own columns, but its prepared
+    map is some 1000 times the observed map's: noted, on the terminal and in the store."""
+    from astropy.io import fits
+
+    data = tmp_path / "data"
+    shutil.copytree(datadir, data)
+    with fits.open(data / planck.CMB_PATTERN.format(method="smica", k=PAIRS[0]), mode="update") as hdul:
+        for name in ("Q_STOKES", "U_STOKES"):
+            hdul[1].data[name] *= 1000
+    cfg = write_config(tmp_path / "a.yaml", run_config(data, {"cmb+noise": tmp_path / "maps.zarr"}))
+    assert cli.main(["ingest", cfg, "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert f"sim {PAIRS[0]} (cmb+noise): the rms of its prepared map is" in err and "units" in err
+    assert err.count("times the observed map's") == 1
+    notes = zarr.open_group(tmp_path / "maps.zarr", mode="r").attrs["notes"]
+    assert "times the observed map's" in notes[str(PAIRS[0])][0]
+
+
 def test_config_errors_name_the_file_and_field(tmp_path, datadir):
     good = run_config(datadir, {"cmb+noise": tmp_path / "m.zarr"})
     invalid = [
