@@ -34,6 +34,12 @@ RESERVED_GROUPS = ("maps", "observed", "sim", "complete", "field", "cell_ids", "
 """Names a result group cannot take: what a map store or a zarr group holds at its root."""
 
 
+def first_ids(ids, n: int = 10) -> str:
+    """The first ``n`` of ``ids`` as a list for a message, then ``, …`` if there are more."""
+    ids = [int(i) for i in ids]
+    return f"{ids[:n]}{', …' if len(ids) > n else ''}"
+
+
 def check_group_name(group: str) -> None:
     """ValueError unless ``group`` is a plain name (:data:`GROUP_NAME`) that is not reserved."""
     import re

@@ -18,8 +18,8 @@ from typing import ClassVar
 import numpy as np
 
 from . import sphere
-from .conventions import digest
 from .beams import check_beam, check_fwhm
+from .conventions import digest
 from .healpix_fits import healpix_nside, open_fits, read_healpix, unit_factor
 from .planck import (KINDS, Q_NAMES, U_NAMES, StokesMaps, _gaussian, _gaussian_name, _polcconv, absolute, kind_parts,
                      sum_simulation)

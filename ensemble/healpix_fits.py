@@ -119,10 +119,9 @@ def _extremes(col: np.ndarray) -> tuple[float, float]:
 def _check_plausible(col: np.ndarray, lo: float, hi: float, unit: str, to_kelvin: float, rms_max: float,
                      where: str) -> None:
     """FitsFormatError if a column (in ``unit``, × ``to_kelvin`` in K) has an rms below
-    ``RMS_RANGE_K[0]`` or above ``rms_max``
-    or a value beyond :data:`ABSURD_INPUT` robust standard deviations (both from 10⁵ pixels; the
-    largest deviation is that of the extremes ``lo``, ``hi`` of :func:`_extremes`, so the column
-    is scanned again only to name the row)."""
+    ``RMS_RANGE_K[0]`` or above ``rms_max`` or a value beyond :data:`ABSURD_INPUT` robust
+    standard deviations (both from 10⁵ pixels; the largest deviation is that of the extremes
+    ``lo``, ``hi`` of :func:`_extremes`, so the column is scanned again only to name the row)."""
     sample = np.asarray(col[:: max(1, col.size // 100_000)], dtype=np.float64)
     center = float(np.median(sample))
     scale = 1.4826 * float(np.median(np.abs(sample - center)))

@@ -35,6 +35,7 @@ import scipy.stats
 import xarray as xr
 
 from . import statistics
+from .conventions import first_ids
 
 RESULT = ["value", "median", "low", "high", "p"]
 ESTIMATORS = ("add-one", "exact")
@@ -179,8 +180,9 @@ def combine_thresholds(observed: xr.DataArray, sims: xr.DataArray, *, tail: str 
                                     np.asarray(sims.transpose("sim", "nu").values, np.float64)])
     if not np.isfinite(pooled).all():
         raise ValueError(f"{sims.name}: cannot combine thresholds with non-finite values (data or simulations)")
-    fisher = -2.0 * np.log(_pooled_p(pooled)).sum(axis=1)
-    fisher_p = float(scipy.stats.combine_pvalues(_pooled_p(pooled)[0], method="fisher").pvalue)
+    p = _pooled_p(pooled)
+    fisher = -2.0 * np.log(p).sum(axis=1)
+    fisher_p = float(scipy.stats.combine_pvalues(p[0], method="fisher").pvalue)
     calibrated = np.sum(fisher >= fisher[0]) / fisher.size
     sims_fisher_p = scipy.stats.chi2.sf(fisher[1:], 2 * pooled.shape[1])
     ks = scipy.stats.kstest(sims_fisher_p, "uniform")
@@ -247,9 +249,8 @@ def require_complete(sims: xr.Dataset) -> None:
     done = np.asarray(sims.complete.values, dtype=bool)
     if not done.all():
         ids = sims.sim.values[~done]
-        raise ValueError(f"{ids.size} of {done.size} simulations are not measured yet (ids {ids[:10].tolist()}"
-                         f"{', …' if ids.size > 10 else ''}); rerun `ensemble measure` with the same config to "
-                         "complete them")
+        raise ValueError(f"{ids.size} of {done.size} simulations are not measured yet (ids {first_ids(ids)}); "
+                         "rerun `ensemble measure` with the same config to complete them")
 
 
 def _inferred(observed: xr.Dataset, sims: xr.Dataset) -> list:

@@ -32,7 +32,7 @@ import xarray as xr
 from . import store
 from .compute import Executor, Interrupted, check_memory, ingest_task_bytes, task_bytes
 from .measurement import MAX_MAPS, MeasurementSpec, measure_batch
-from .conventions import PROVENANCE_KEYS, check_group_name, default_lmax, digest, jsonable
+from .conventions import PROVENANCE_KEYS, check_group_name, default_lmax, digest, first_ids, jsonable
 from .provenance import provenance_attrs
 
 
@@ -199,7 +199,7 @@ def measure(ensemble, results, spec: MeasurementSpec, *, group: str = "default",
     failed = getattr(ensemble, "failed", [])
     if failed:
         warnings.warn(f"map store {ensemble.path}: {len(failed)} sims whose files could not be read are left out "
-                      f"(ids {failed[:10]}{', …' if len(failed) > 10 else ''}; their errors are in the store "
+                      f"(ids {first_ids(failed)}; their errors are in the store "
                       "attribute failed_sims): fix the files and rerun `ensemble ingest` to add them", IngestWarning,
                       stacklevel=2)
     attrs = {**ensemble.attrs(), **spec.attrs()}
@@ -243,9 +243,8 @@ def _inferred_sims(results, group: str, sims) -> xr.Dataset:
     ids = np.asarray(sims, np.int64)
     lacking = ids[~np.isin(ids, table.sim.values)]
     if lacking.size:
-        more = ", …" if lacking.size > 10 else ""
         raise ValueError(f"{results}/{group}: {lacking.size} of the {ids.size} sims to infer are not measured (ids "
-                         f"{lacking[:10].tolist()}{more}); run `ensemble measure` first")
+                         f"{first_ids(lacking)}); run `ensemble measure` first")
     return table.sel(sim=ids)
 
 
@@ -525,8 +524,7 @@ def _open_ingested(kind: str, path: Path, ensemble, sims, config: dict | None) -
                if recorded.get(s, stats) != stats]
     if changed:
         warnings.warn(f"map store {path}: the files of {len(changed)} sims changed since they were prepared (ids "
-                      f"{changed[:10]}{', …' if len(changed) > 10 else ''}): they are prepared again", IngestWarning,
-                      stacklevel=3)
+                      f"{first_ids(changed)}): they are prepared again", IngestWarning, stacklevel=3)
         table = store.unmark(path, None, changed)
     chunks = table.chunks()
     todo = {int(s): (chunks, int(p)) for p, s in enumerate(table.sims) if not table.complete[p]}

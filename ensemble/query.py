@@ -27,7 +27,7 @@ import xarray as xr
 import zarr
 
 from . import statistics
-from .conventions import jsonable
+from .conventions import first_ids, jsonable
 
 PARTS = ("sims", "observed", "inference")
 
@@ -161,7 +161,7 @@ def _select_sim(ds, sim, text: str):
     if pending.any():
         missing = ids[pending]
         out.attrs["note"] = (f"{missing.size} of {int(keep.sum())} simulations are not measured yet and are left out "
-                             f"(ids {missing[:10].tolist()}{', …' if missing.size > 10 else ''})")
+                             f"(ids {first_ids(missing)})")
     return out
 
 
