@@ -6,13 +6,19 @@ cut and on the full sky.
 Run: ``python benchmarks/bench_kernels.py [--repeats 7]`` (about 40 s on 2 cores). Prints the
 machine, the agreement of the naive implementation with the kernel, and a table of ms per map
 (median and min over the repeats; three times as many for the kernel alone) with the ratio
-naive/fused; the α+D and V0–V2 kernels are timed in alternation, so that both see the same load.
+naive/fused; the α+D and V0–V2 kernels are timed in alternation, so that both see the same load,
+beside the α+D kernel of commit :data:`BASELINE` (read from git history when there is one), the
+kernel against which the V0–V2 and patch statistics were given their 2× budget.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import subprocess
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -31,6 +37,23 @@ BATCH = 32
 TARGET_MS = 2.0
 TARGET_SPEEDUP = 20.0
 TARGET_FUNCTIONALS = 2.0
+BASELINE = "f060b21"  # the α+D kernel when V0–V2 and patches were asked for, at most 2× its cost
+
+
+def baseline_kernels(commit: str = BASELINE):
+    """``ensemble/kernels.py`` as of ``commit``, imported from git history, or None outside a git
+    checkout that holds it."""
+    try:
+        source = subprocess.run(["git", "show", f"{commit}:ensemble/kernels.py"], cwd=Path(__file__).parent,
+                                capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    path = Path(tempfile.mkdtemp()) / f"kernels_{commit}.py"
+    path.write_text(source)
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def naive_tensors(u, u_theta, u_phi, pix, nu, dnu, domega, e_theta, e_phi, weights):
@@ -114,6 +137,9 @@ def main(repeats: int) -> None:
     thresholds = Thresholds.uniform(-2, 2, 33)
     footprints = [Footprint(galactic_cut(NSIDE, 12.7), name="galactic-cut-12.7"), Footprint.full_sky(NSIDE)]
 
+    baseline = baseline_kernels()
+    print(f"baseline: the alpha+D kernel of {BASELINE}" if baseline else
+          f"baseline: the alpha+D kernel of {BASELINE} is not in this checkout's git history; not timed")
     rows = []
     for footprint in footprints:
         label = f"{footprint.name} (fsky {footprint.fsky:.2f})"
@@ -126,14 +152,19 @@ def main(repeats: int) -> None:
             layout = Patches(nside=2, min_fraction=0.0).layout(footprint)  # 48 patches
             for level in (0, 2):
                 kernels.fused_batch_tensors(*kernel_args(block[:1], footprint, thresholds, level), layout)
-            fused, functionals, local, local_functionals = {}, {}, {}, {}
+            if baseline:
+                baseline.fused_batch_tensors(*kernel_args(first[:1], footprint, thresholds)[:-1])
+            fused, functionals, local, local_functionals, base = {}, {}, {}, {}, {}
             for n in (1, BATCH):
                 plain, full_args = kernel_args(first[:n], footprint, thresholds), kernel_args(block[:n], footprint,
                                                                                              thresholds, 2)
-                fused[n], functionals[n], local[n], local_functionals[n] = timed_together(
-                    [lambda: kernels.fused_batch_tensors(*plain), lambda: kernels.fused_batch_tensors(*full_args),
-                     lambda: kernels.fused_batch_tensors(*plain, layout),
-                     lambda: kernels.fused_batch_tensors(*full_args, layout)], 3 * repeats, n)  # ~1 ms calls
+                calls = [lambda: kernels.fused_batch_tensors(*plain), lambda: kernels.fused_batch_tensors(*full_args),
+                         lambda: kernels.fused_batch_tensors(*plain, layout),
+                         lambda: kernels.fused_batch_tensors(*full_args, layout)]
+                if baseline:
+                    calls.append(lambda: baseline.fused_batch_tensors(*plain[:-1]))
+                fused[n], functionals[n], local[n], local_functionals[n], *base[n] = timed_together(
+                    calls, 3 * repeats, n)  # ~1 ms calls
             single_args = (*first[0], *naive_args(footprint, thresholds))
             naive = timed(lambda: naive_tensors(*single_args), repeats)
             measure(first[:1], footprint, thresholds)
@@ -144,6 +175,7 @@ def main(repeats: int) -> None:
                                         ("  + 48 patches", 1, local[1]), ("  + 48 patches", BATCH, local[BATCH]),
                                         ("  + V0-V2 + 48 patches", 1, local_functionals[1]),
                                         ("  + V0-V2 + 48 patches", BATCH, local_functionals[BATCH]),
+                                        *((f"alpha+D kernel of {BASELINE}", n, base[n][0]) for n in base if baseline),
                                         ("measure (xarray)", BATCH, full), ("naive numpy", 1, naive)):
                 rows.append((name, label, dtype, n, med, low, naive[0] / med))
 
@@ -167,14 +199,16 @@ def main(repeats: int) -> None:
           f"{'met' if worst_ms <= TARGET_MS else 'MISSED'}")
     print(f"target fused kernel >= {TARGET_SPEEDUP:g}x faster than naive numpy: worst {worst_speedup:.1f}x -> "
           f"{'met' if worst_speedup >= TARGET_SPEEDUP else 'MISSED'}")
-    pairs = [(a[5], b[5]) for a in kernel_rows for b in rows
-             if b[0] == "fused kernel + V0-V2" and b[1:4] == a[1:4]]
-    for name in ("fused kernel + V0-V2", "  + 48 patches", "  + V0-V2 + 48 patches"):
-        pairs = [(a[5], b[5]) for a in kernel_rows for b in rows if b[0] == name and b[1:4] == a[1:4]]
-        worst_cost = max(b / a for a, b in pairs)
-        print(f"target {name.strip()} <= {TARGET_FUNCTIONALS:g}x the alpha+D kernel (same footprint, dtype, "
-              f"batch; min times, timed in alternation): worst {worst_cost:.2f}x -> "
-              f"{'met' if worst_cost <= TARGET_FUNCTIONALS else 'MISSED'}")
+    references = [("fused kernel", "the alpha+D kernel")]
+    if baseline:
+        references.insert(0, (f"alpha+D kernel of {BASELINE}", f"the alpha+D kernel of {BASELINE}"))
+    for reference, said in references:
+        for name in ("fused kernel + V0-V2", "  + 48 patches", "  + V0-V2 + 48 patches"):
+            pairs = [(a[5], b[5]) for a in rows if a[0] == reference for b in rows if b[0] == name and b[1:4] == a[1:4]]
+            worst_cost = max(b / a for a, b in pairs)
+            print(f"target {name.strip()} <= {TARGET_FUNCTIONALS:g}x {said} (same footprint, dtype, batch; min "
+                  f"times, timed in alternation): worst {worst_cost:.2f}x -> "
+                  f"{'met' if worst_cost <= TARGET_FUNCTIONALS else 'MISSED'}")
 
 
 if __name__ == "__main__":

@@ -21,6 +21,8 @@ import math
 
 import numba
 import numpy as np
+from numba.core import types
+from numba.extending import overload
 
 TENSOR_COMPONENTS = ("a", "b", "c")
 
@@ -216,7 +218,7 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
     padded[nnu + 2] = np.inf
     xs, ta, tb, tc = np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK)
     values, tk = np.empty(BLOCK), np.empty(BLOCK)
-    guess = np.empty(BLOCK, np.int64)
+    guess = np.empty(BLOCK, np.uint64)  # unsigned indices: no negative-index wraparound code
     d = np.zeros((6, BLOCK))  # D terms: partial sums per block position, or (local) the block's own terms
     dxx, dyy, dzz, dxy, dxz, dyz = d[0], d[1], d[2], d[3], d[4], d[5]
     npatch = 1 if local is None else local[2].shape[0]
@@ -225,7 +227,8 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
     # takes pixels in no bin. below[p, k]: pixels with exactly k thresholds ≤ x
     sums = np.zeros((npatch, nnu + 1, 8))
     below = np.zeros((npatch, nnu + 1), np.int64)
-    p, q, uq = 0, 0.0, 0.0
+    p, q, uq = np.uint64(0), 0.0, 0.0
+    one, two, spare = np.uint64(1), np.uint64(2), np.uint64(nnu)
     transported, curved = local is not None, curvature is not None
     if local is not None:
         patch_of, rotation = local[0], local[1]
@@ -291,26 +294,26 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
             for j in range(m):
                 x, i = xs[j], guess[j]
                 if local is not None:
-                    p = pb[j]
+                    p = np.uint64(pb[j])
                     re, im = ta[j] - tb[j], -2.0 * tc[j]  # e^{-2iβ} ((a − b) − 2ic)
                     q, uq = re * c2b[j] + im * s2b[j], im * c2b[j] - re * s2b[j]
-                if x - padded[i] >= half and x - padded[i + 1] < half and x - padded[i + 2] < -half:
+                if x - padded[i] >= half and x - padded[i + one] < half and x - padded[i + two] < -half:
                     # the guess is right and x lies in bin i or in none (the spare last row)
-                    row = i if x - padded[i + 1] >= -half else nnu
+                    row = i if x - padded[i + one] >= -half else spare
                     _add_pixel(sums, p, row, ta[j], tb[j], tc[j], tk[j] if curved else 0.0, q, uq, transported, curved)
                     if above is not None:
                         # ν_(i-1) < x < ν_(i+1): i or i + 1 thresholds are ≤ x
                         if values[j] == x:
-                            below[p, i + 1 if x >= padded[i + 1] else i] += 1
+                            below[p, i + np.uint64(x >= padded[i + one])] += 1
                         else:
-                            below[p, _thresholds_below(values[j], nu, i)] += 1
+                            below[p, _thresholds_below(values[j], nu, np.int64(i))] += 1
                     continue
                 if above is not None:
-                    below[p, _thresholds_below(values[j], nu, i)] += 1
-                i = _first_bin(x, nu, half, i)
-                while i < nnu and x - nu[i] >= -half:
-                    _add_pixel(sums, p, i, ta[j], tb[j], tc[j], tk[j] if curved else 0.0, q, uq, transported, curved)
-                    i += 1
+                    below[p, _thresholds_below(values[j], nu, np.int64(i))] += 1
+                b = _first_bin(x, nu, half, np.int64(i))
+                while b < nnu and x - nu[b] >= -half:
+                    _add_pixel(sums, p, b, ta[j], tb[j], tc[j], tk[j] if curved else 0.0, q, uq, transported, curved)
+                    b += 1
             if local is not None:  # D per patch: consecutive pixels mostly share one
                 _add_d(ld, pb, d, m)
     norm = domega / (16.0 * np.pi * dnu) * inv_std
@@ -351,6 +354,55 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
     return mean, std, nbad
 
 
+def _row(values, s):
+    """values[s], or None for None (compiled code only)."""
+
+
+def _second(maps, s):
+    """The second derivatives maps[s, 3:6], or None for None (compiled code only)."""
+
+
+def _local(local, s):
+    """The ``local`` argument of :func:`fused_map_tensors` for map s of a batch, or None (compiled
+    code only)."""
+
+
+@overload(_row)
+def _row_typed(values, s):
+    if isinstance(values, types.NoneType):
+        return lambda values, s: None
+    return lambda values, s: values[s]
+
+
+@overload(_second)
+def _second_typed(maps, s):
+    if isinstance(maps, types.NoneType):
+        return lambda maps, s: None
+    return lambda maps, s: maps[s, 3:6]
+
+
+@overload(_local)
+def _local_typed(local, s):
+    if isinstance(local, types.NoneType):
+        return lambda local, s: None
+    return lambda local, s: (local[0], local[1], local[2][s], local[3][s], local[4][s], local[5][s], local[6][s],
+                             local[7][s])
+
+
+@_jit
+def _map_batch(maps, runs, ring, azimuth, weights, nu, dnu, domega, tensor, counts, dtensor, moments, above,
+               second, curvature, local):
+    """:func:`fused_map_tensors` over the maps of a batch, in one compiled loop: every output and
+    the local outputs carry a leading sim axis; second is None or the maps themselves."""
+    for s in range(maps.shape[0]):
+        mean, std, nbad = fused_map_tensors(maps[s, 0], maps[s, 1], maps[s, 2], runs, ring, azimuth, weights, nu,
+                                            dnu, domega, tensor[s], counts[s], dtensor[s], _row(above, s),
+                                            _second(second, s), _row(curvature, s), _local(local, s))
+        moments[s, 0] = mean
+        moments[s, 1] = std
+        moments[s, 2] = nbad
+
+
 def fused_batch_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, functionals=0, patches=None):
     """:func:`fused_map_tensors` over a batch ``maps (nsim, nf, npix)`` = [u, u_;θ, u_;φ, …] per
     map (C-contiguous, so that every map is read as contiguous rows). functionals: 0, the
@@ -366,34 +418,26 @@ def fused_batch_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, fun
     npatch, 6), above, curvature)``.
     """
     nsim, nnu = maps.shape[0], nu.size
-    tensor = np.empty((nsim, nnu, 3))
-    counts = np.empty((nsim, nnu), dtype=np.int64)
-    dtensor = np.empty((nsim, 6))
-    moments = np.empty((nsim, 3))
-    above = np.zeros((nsim, nnu), dtype=np.int64)
-    curvature = np.zeros((nsim, nnu))
-    local = None
-    if patches is not None:
-        local = (np.empty((nsim, patches.size, nnu, 3)), np.empty((nsim, patches.size, nnu, 2)),
-                 np.empty((nsim, patches.size, nnu), np.int64), np.empty((nsim, patches.size, 6)),
-                 np.zeros((nsim, patches.size, nnu), np.int64), np.zeros((nsim, patches.size, nnu)))
-    for s in range(nsim):
-        optional = (above[s] if functionals >= 1 else None, maps[s, 3:6] if functionals >= 2 else None,
-                    curvature[s] if functionals >= 2 else None)
-        args = (maps[s, 0], maps[s, 1], maps[s, 2], runs, ring, azimuth, weights, nu, dnu, domega)
-        if patches is None:
-            moments[s] = fused_map_tensors(*args, tensor[s], counts[s], dtensor[s], *optional)
-            continue
-        for g, (patch_of, rotation, members) in enumerate(patches.groups):
-            part = tuple(np.zeros((members.size + 1, *o.shape[2:]), o.dtype) for o in local)  # + the pixels of none
-            outputs = (tensor[s], counts[s], dtensor[s], *optional)
-            if g > 0:  # the global sums of the first group stand
-                outputs = tuple(o if o is None or o is optional[1] else np.empty_like(o) for o in outputs)
-            result = fused_map_tensors(*args, *outputs, (patch_of, rotation, *part))
-            moments[s] = result if g == 0 else moments[s]
-            for o, p in zip(local, part):
-                o[s, members] = p[:members.size]
-    return tensor, counts, dtensor, moments, above, curvature, local
+    outputs = (np.empty((nsim, nnu, 3)), np.empty((nsim, nnu), dtype=np.int64), np.empty((nsim, 6)),
+               np.empty((nsim, 3)), np.zeros((nsim, nnu), dtype=np.int64), np.zeros((nsim, nnu)))
+    tensor, counts, dtensor, moments, above, curvature = outputs
+    targets = (tensor, counts, dtensor, moments, above if functionals >= 1 else None,
+               maps if functionals >= 2 else None, curvature if functionals >= 2 else None)
+    args = (maps, runs, ring, azimuth, weights, nu, dnu, domega)
+    if patches is None:
+        _map_batch(*args, *targets, None)
+        return *outputs, None
+    shapes = ((nnu, 3, np.float64), (nnu, 2, np.float64), (nnu, np.int64), (6, np.float64), (nnu, np.int64),
+              (nnu, np.float64))
+    local = tuple(np.zeros((nsim, patches.size, *shape[:-1]), shape[-1]) for shape in shapes)
+    for g, (patch_of, rotation, members) in enumerate(patches.groups):
+        part = tuple(np.zeros((nsim, members.size + 1, *o.shape[2:]), o.dtype) for o in local)  # + the pixels of none
+        if g > 0:  # the global sums of the first group stand
+            targets = tuple(o if o is None or o is maps else np.empty_like(o) for o in targets)
+        _map_batch(*args, *targets, (patch_of, rotation, *part))
+        for o, p in zip(local, part):
+            o[:, members] = p[:, :members.size]
+    return *outputs, local
 
 
 def alpha_from_tensor(tensor: np.ndarray) -> np.ndarray:
