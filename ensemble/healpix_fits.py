@@ -10,6 +10,8 @@ trusted and checked:
 * ``NSIDE`` (if present) must match the number of pixels; ``PIXTYPE`` must be ``'HEALPIX'`` and
   ``INDXSCHM`` ``'IMPLICIT'`` if present; ``FIRSTPIX``/``LASTPIX`` must span the full sky.
 * ``NSIDE``, ``FIRSTPIX``, ``LASTPIX`` must be integers.
+* ``COORDSYS`` (if present) must be Galactic (``'GALACTIC'`` or ``'G'``): masks, cuts and
+  directions are Galactic, and a map in other coordinates would be measured under the wrong cut.
 * ``TUNITn``: ``K_CMB`` (×1e6) or ``uK_CMB``/``μK``; anything else is an error; a missing unit
   is an error unless the caller passes ``assume_units`` (``units`` overrides TUNITn). A map
   whose rms in K is outside :data:`RMS_RANGE_K` (empty, or in another unit than its label) or
@@ -58,6 +60,8 @@ __all__ = ["FitsFormatError", "FitsFormatWarning", "HealpixMaps", "BinaryMask", 
 _UNITS = {"K_CMB": 1e6, "KCMB": 1e6, "K": 1e6, "UK_CMB": 1.0, "UKCMB": 1.0, "UK": 1.0}
 
 ORDERINGS = {"RING": "RING", "NESTED": "NEST"}
+GALACTIC = ("GALACTIC", "G")
+"""The values of the COORDSYS keyword that are accepted (case-insensitive)."""
 """The values of the ORDERING keyword and ducc0's names of the schemes."""
 
 ORDERING_SAMPLE = 20_000
@@ -391,6 +395,10 @@ def read_healpix(path, wanted, *, hdu: int | None = None, convert_units: bool = 
             value = _keyword(hdul, hdu, key)
             if value is not None and str(value).strip().upper() != ok:
                 raise FitsFormatError(f"{where}: keyword {key} = {value!r}, expected {ok!r} (full-sky HEALPix map)")
+        coordsys = _keyword(hdul, hdu, "COORDSYS")
+        if coordsys is not None and str(coordsys).strip().upper() not in GALACTIC:
+            raise FitsFormatError(f"{where}: keyword COORDSYS = {coordsys!r}, expected 'GALACTIC' (masks and "
+                                  "directions are Galactic: rotate the map to Galactic coordinates first)")
 
         factors, units_in = [], []
         for i in idx:

@@ -327,8 +327,6 @@ class StoreReport:
     bad: dict[int, str] = field(default_factory=dict)
     unavailable: list[int] = field(default_factory=list)
     notes: dict[int, list[str]] = field(default_factory=dict)
-    inputs: dict[str, list] = field(default_factory=dict)
-    """``{sim: [[size, mtime_ns] of each file]}`` of the sims to prepare, taken when the store was opened."""
 
 
 def _read(ensemble, sim: int):
@@ -509,7 +507,8 @@ def _open_ingested(kind: str, path: Path, ensemble, sims, config: dict | None) -
     """Open (or create) the map store of ``kind`` for the ids of ``sims`` its source offers;
     its report and the sims still to write, ``{sim: (the store's Chunks, position)}``: those not
     written, and those whose files changed since they were (marked not written first, so that
-    a kill cannot leave them half rewritten)."""
+    a kill cannot leave them half rewritten). The stats of the files of the sims to write are
+    recorded (``inputs``) before any is written, so that a sim is never held without them."""
     checked = {**ensemble.attrs(), "sim_kind": ensemble.kind or kind}  # before the listing of the simulations
     offered = np.asarray(ensemble.sims, dtype=np.int64)
     wanted = offered if sims is None else store.sim_ids(sims)
@@ -528,8 +527,10 @@ def _open_ingested(kind: str, path: Path, ensemble, sims, config: dict | None) -
         table = store.unmark(path, None, changed)
     chunks = table.chunks()
     todo = {int(s): (chunks, int(p)) for p, s in enumerate(table.sims) if not table.complete[p]}
-    report = StoreReport(kind, path, unavailable=unavailable.tolist(), inputs=_input_stats(ensemble, list(todo)))
-    return report, todo
+    stats = _input_stats(ensemble, list(todo))
+    if stats:
+        store.set_attrs(path, {"inputs": {**recorded, **stats}})
+    return StoreReport(kind, path, unavailable=unavailable.tolist()), todo
 
 
 def _warn_notes(notes, warned: set) -> None:
@@ -554,8 +555,6 @@ def _record_failures(report: StoreReport) -> None:
     prepared = {str(k) for k in report.prepared}
     notes = {k: v for k, v in group.attrs.get("notes", {}).items() if k not in prepared}  # a redone sim's are new
     group.attrs["notes"] = {**notes, **{str(k): v for k, v in report.notes.items()}}
-    group.attrs["inputs"] = {**group.attrs.get("inputs", {}), **{k: report.inputs[k] for k in prepared
-                                                                  if k in report.inputs}}
     report.held = len(written)
     report.prepared.sort()
 

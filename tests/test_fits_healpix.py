@@ -47,6 +47,19 @@ def test_ordering_other_than_nested_or_ring_is_an_error(tmp_path, sky, ordering)
         read_qu(path)
 
 
+@pytest.mark.parametrize("coordsys", ["CELESTIAL", "C", "ECLIPTIC", "E", "EQUATORIAL"])
+def test_a_map_in_other_than_galactic_coordinates_is_an_error(tmp_path, sky, coordsys):
+    path = write(tmp_path / "eq.fits", sky, coordsys=coordsys)
+    with pytest.raises(FitsFormatError, match=rf"eq\.fits HDU 1: keyword COORDSYS = {coordsys!r}, expected 'GALACTIC'"):
+        read_qu(path)
+
+
+@pytest.mark.parametrize("coordsys", ["GALACTIC", "G", "galactic ", None])
+def test_galactic_or_unstated_coordinates_are_read(tmp_path, sky, coordsys):
+    a = read_qu(write(tmp_path / "g.fits", sky, coordsys=coordsys))
+    np.testing.assert_allclose(a.q, sky[1], rtol=1e-6, atol=1e-6 * np.abs(sky[1]).max())
+
+
 def test_truncated_file_is_an_error(tmp_path, sky):
     path = write(tmp_path / "t.fits", sky)
     data = path.read_bytes()

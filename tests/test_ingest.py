@@ -270,6 +270,27 @@ def test_a_sim_whose_file_changed_is_prepared_again(tmp_path, datadir, capsys):
                                   open_maps(tmp_path / "fresh.zarr").maps.values)
 
 
+def test_a_sim_of_a_killed_run_whose_file_changed_is_prepared_again(tmp_path, datadir, monkeypatch, capsys):
+    """A run killed after writing its sims, before its end (as if by SIGKILL: nothing of the end
+    of the run is done), has recorded the stats of their files: a file changed afterwards is
+    noticed by the next ingest."""
+    from astropy.io import fits
+
+    data = tmp_path / "data"
+    shutil.copytree(datadir, data)
+    cfg = write_config(tmp_path / "a.yaml", run_config(data, {"cmb+noise": tmp_path / "maps.zarr"}))
+    with monkeypatch.context() as patched:
+        patched.setattr(pipeline, "_record_failures", lambda report: None)
+        assert cli.main(["ingest", cfg, "--quiet"]) == 0
+    changed = data / planck.CMB_PATTERN.format(method="smica", k=PAIRS[2])
+    with fits.open(changed, mode="update") as hdul:
+        hdul[1].data["Q_STOKES"] *= 1.5
+    assert cli.main(["ingest", cfg, "--quiet"]) == 0
+    out = capsys.readouterr()
+    assert "prepared 1 now" in out.out
+    assert f"the files of 1 sims changed since they were prepared (ids [{PAIRS[2]}])" in out.err
+
+
 def test_a_sim_of_an_implausible_amplitude_is_noted(tmp_path, datadir, capsys):
     """A CMB file in mK labelled K_CMB passes every check of its own columns, but its prepared
     map is some 1000 times the observed map's: noted, on the terminal and in the store."""
