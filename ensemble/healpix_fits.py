@@ -9,7 +9,7 @@ trusted and checked:
   in either order, and a map clearly smoother in the other order than in the header's is noted.
 * ``NSIDE`` (if present) must match the number of pixels; ``PIXTYPE`` must be ``'HEALPIX'`` and
   ``INDXSCHM`` ``'IMPLICIT'`` if present; ``FIRSTPIX``/``LASTPIX`` must span the full sky.
-* ``NSIDE``, ``FIRSTPIX``, ``LASTPIX`` must be integers.
+* ``NSIDE``, ``FIRSTPIX``, ``LASTPIX`` must be integers; two wanted columns may not be equal.
 * ``COORDSYS`` (if present) must be Galactic (``'GALACTIC'`` or ``'G'``): masks, cuts and
   directions are Galactic, and a map in other coordinates would be measured under the wrong cut.
 * ``TUNITn``: ``K_CMB`` (×1e6) or ``uK_CMB``/``μK``; anything else is an error; a missing unit
@@ -37,6 +37,7 @@ column access would give them.
 
 from __future__ import annotations
 
+import itertools
 import os
 import re
 import warnings
@@ -459,6 +460,10 @@ def read_healpix(path, wanted, *, hdu: int | None = None, convert_units: bool = 
             _check_ordering(col, ordering, where, attrs)
         _to_ring(col, ordering, maps[k], factors[k])
         del col
+    for a, b in itertools.combinations(range(len(idx)), 2):
+        if np.array_equal(maps[a], maps[b]):
+            raise FitsFormatError(f"{where}: columns {names[idx[a]]} and {names[idx[b]]} hold the same values "
+                                  "(one copied into the other?), expected different maps")
     if bad_any is not None and ordering == "NESTED":
         bad_any = bad_any[_nested_rows(nside)]
     attrs.update({"ordering_in": ordering, "nside_in": nside, "units_in": units_in,

@@ -144,33 +144,31 @@ def _column_total(values, c):
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
+def _plus(total, d, j):
+    """The 6-tuple ``total`` plus the D terms ``d[:, j]`` of pixel j."""
+    return (total[0] + d[0, j], total[1] + d[1, j], total[2] + d[2, j], total[3] + d[3, j], total[4] + d[4, j],
+            total[5] + d[5, j])
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _flush(ld, p, total):
+    """ld[p] += the 6-tuple ``total``."""
+    for c in range(6):
+        ld[p, c] += total[c]
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
 def _add_d(ld, patch, d, m):
     """Add the D terms ``d (6, BLOCK)`` of the first m pixels of a block to the rows ``patch``
     of ``ld (npatch, 6)``, summing runs of one patch in registers."""
-    p = patch[0]
-    a0, a1, a2, a3, a4, a5 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    zero = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    p, total = patch[0], zero
     for j in range(m):
         if patch[j] != p:
-            ld[p, 0] += a0
-            ld[p, 1] += a1
-            ld[p, 2] += a2
-            ld[p, 3] += a3
-            ld[p, 4] += a4
-            ld[p, 5] += a5
-            a0, a1, a2, a3, a4, a5 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-            p = patch[j]
-        a0 += d[0, j]
-        a1 += d[1, j]
-        a2 += d[2, j]
-        a3 += d[3, j]
-        a4 += d[4, j]
-        a5 += d[5, j]
-    ld[p, 0] += a0
-    ld[p, 1] += a1
-    ld[p, 2] += a2
-    ld[p, 3] += a3
-    ld[p, 4] += a4
-    ld[p, 5] += a5
+            _flush(ld, p, total)
+            p, total = patch[j], zero
+        total = _plus(total, d, j)
+    _flush(ld, p, total)
 
 
 @_jit

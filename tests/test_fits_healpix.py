@@ -60,6 +60,14 @@ def test_galactic_or_unstated_coordinates_are_read(tmp_path, sky, coordsys):
     np.testing.assert_allclose(a.q, sky[1], rtol=1e-6, atol=1e-6 * np.abs(sky[1]).max())
 
 
+def test_a_column_copied_into_another_is_an_error(tmp_path, sky):
+    copied = sky.copy()
+    copied[2] = copied[1]
+    path = write(tmp_path / "copy.fits", copied)
+    with pytest.raises(FitsFormatError, match=r"copy\.fits HDU 1: columns Q_STOKES and U_STOKES hold the same values"):
+        read_qu(path)
+
+
 def test_truncated_file_is_an_error(tmp_path, sky):
     path = write(tmp_path / "t.fits", sky)
     data = path.read_bytes()
