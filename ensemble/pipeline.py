@@ -342,12 +342,17 @@ AMPLITUDE = (0.01, 30.0)
 map's: no simulation is 30 times the data, none 100 times weaker but a noise map or a B map
 (which may be far weaker than the data); outside, a unit is probably wrong (mK read as K)."""
 
+NOISE_HIGH = 3.0
+"""The highest plausible ratio for a noise simulation: the data hold the noise, so no noise map
+is much stronger than them (a T noise map read 1000 times too strong is some 15 times the data)."""
+
 
 def _amplitude_note(kind: str, field: str, sim: int, prepared: np.ndarray, reference: float | None) -> list[str]:
     """A note if the rms of the prepared map ``(nf, npix)`` of sim ``sim`` is not a plausible
-    multiple (:data:`AMPLITUDE`) of its store's observed map's rms ``reference``."""
+    multiple (:data:`AMPLITUDE`, :data:`NOISE_HIGH`) of its store's observed map's rms ``reference``."""
     rms = float(np.std(prepared[0], dtype=np.float64))
-    low, high = (0.0 if kind == "noise" or field == "B" else AMPLITUDE[0]), AMPLITUDE[1]
+    low = 0.0 if kind == "noise" or field == "B" else AMPLITUDE[0]
+    high = NOISE_HIGH if kind == "noise" else AMPLITUDE[1]
     if not reference or low <= rms / reference <= high:
         return []
     return [f"sim {sim} ({kind}): the rms of its prepared map is {rms / reference:.3g} times the observed map's "

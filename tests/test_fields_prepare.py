@@ -3,6 +3,7 @@ temperature pixel window), B from Q/U; sources hand out I when asked; ingest fil
 stores reading every file once."""
 
 import collections
+import shutil
 
 import numpy as np
 import pytest
@@ -136,4 +137,23 @@ def test_ingest_fills_t_e_b_stores_reading_each_file_once(datadir, tmp_path, mon
         ds = xr.open_zarr(path, consolidated=False)
         assert ds.attrs["field"] == ensembles[key].config.field and ds.attrs["fields"] == list(FIELDS)
         assert ds.attrs["sim_kind"] == ensembles[key].kind
+        assert not any("times the observed map's" in n for notes in ds.attrs["notes"].values() for n in notes), key
         np.testing.assert_array_equal(ds.maps.sel(sim=2).values, ensembles[key].draw(2).astype(np.float32))
+
+
+def test_a_temperature_noise_map_read_1000_times_too_strong_is_noted(datadir, tmp_path):
+    """T noise is a few thousandths of the data's rms: read 1000 times too strong (mK as K) it
+    is still below the 30x bound of signal maps, but above the noise maps' 3x."""
+    from astropy.io import fits
+
+    data = tmp_path / "data"
+    shutil.copytree(datadir, data)
+    with fits.open(data / planck.NOISE_PATTERN.format(method="smica", k=1), mode="update") as hdul:
+        hdul[1].data["I_STOKES"] *= 1000
+    src = sources.get_source("smica", data_dir=data, kind="noise", intensity=True)
+    ensemble = src.prepared(PreparationConfig(nside_out=16, field="T"))
+    with pytest.warns(pipeline.IngestWarning, match=r"sim 1 \(noise\): the rms of its prepared map is"):
+        pipeline.ingest({"noise": ensemble}, {"noise": tmp_path / "noise-T.zarr"},
+                        executor=Executor(num_threads=1, progress=False))
+    notes = xr.open_zarr(tmp_path / "noise-T.zarr", consolidated=False).attrs["notes"]
+    assert list(notes) == ["1"]
