@@ -48,8 +48,10 @@ def baseline_kernels(commit: str = BASELINE):
                                 capture_output=True, text=True, check=True).stdout
     except (OSError, subprocess.CalledProcessError):
         return None
-    path = Path(tempfile.mkdtemp()) / f"kernels_{commit}.py"
-    path.write_text(source)
+    path = Path(tempfile.gettempdir()) / "ensemble-bench" / f"kernels_{commit}.py"  # kept: numba's cache stays valid
+    path.parent.mkdir(exist_ok=True)
+    if not path.exists() or path.read_text() != source:
+        path.write_text(source)
     spec = importlib.util.spec_from_file_location(path.stem, path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)

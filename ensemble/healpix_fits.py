@@ -10,8 +10,9 @@ trusted and checked:
 * ``NSIDE`` (if present) must match the number of pixels; ``PIXTYPE`` must be ``'HEALPIX'`` and
   ``INDXSCHM`` ``'IMPLICIT'`` if present; ``FIRSTPIX``/``LASTPIX`` must span the full sky.
 * ``NSIDE``, ``FIRSTPIX``, ``LASTPIX`` must be integers; two wanted columns may not be equal.
-* ``COORDSYS`` (if present) must be Galactic (``'GALACTIC'`` or ``'G'``): masks, cuts and
-  directions are Galactic, and a map in other coordinates would be measured under the wrong cut.
+* ``COORDSYS`` (if present and not blank) must be Galactic (``'GALACTIC'``, ``'GAL'``, ``'G'``):
+  masks, cuts and directions are Galactic, and a map in other coordinates would be measured
+  under the wrong cut.
 * ``TUNITn``: ``K_CMB`` (×1e6) or ``uK_CMB``/``μK``; anything else is an error; a missing unit
   is an error unless the caller passes ``assume_units`` (``units`` overrides TUNITn). A map
   whose rms in K is outside :data:`RMS_RANGE_K` (empty, or in another unit than its label) or
@@ -61,9 +62,10 @@ __all__ = ["FitsFormatError", "FitsFormatWarning", "HealpixMaps", "BinaryMask", 
 _UNITS = {"K_CMB": 1e6, "KCMB": 1e6, "K": 1e6, "UK_CMB": 1.0, "UKCMB": 1.0, "UK": 1.0}
 
 ORDERINGS = {"RING": "RING", "NESTED": "NEST"}
-GALACTIC = ("GALACTIC", "G")
-"""The values of the COORDSYS keyword that are accepted (case-insensitive)."""
 """The values of the ORDERING keyword and ducc0's names of the schemes."""
+
+GALACTIC = ("GALACTIC", "GAL", "G", "")
+"""The values of the COORDSYS keyword that are read (case-insensitive; blank: as if absent)."""
 
 ORDERING_SAMPLE = 20_000
 """Pixels sampled by :func:`ordering_ratios`."""

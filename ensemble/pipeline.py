@@ -524,8 +524,14 @@ def _open_ingested(kind: str, path: Path, ensemble, sims, config: dict | None) -
                              label=f"map store {path}")
     store.set_attrs(path, {**ensemble.source.listing(), "unavailable_sims": unavailable.tolist()})
     recorded = store.read_attrs(path).get("inputs", {})
-    changed = [int(s) for s, stats in _input_stats(ensemble, table.sims[table.complete]).items()
-               if recorded.get(s, stats) != stats]
+    held = _input_stats(ensemble, table.sims[table.complete])
+    changed = [int(s) for s, stats in held.items() if recorded.get(s, stats) != stats]
+    unrecorded = {s: stats for s, stats in held.items() if s not in recorded}
+    if unrecorded:  # (a store of an earlier version): checked from now on
+        warnings.warn(f"map store {path}: {len(unrecorded)} sims were prepared without a record of their files "
+                      f"(ids {first_ids(sorted(map(int, unrecorded)))}): their files are taken as unchanged and "
+                      "recorded now", IngestWarning, stacklevel=3)
+        recorded = {**recorded, **unrecorded}
     if changed:
         warnings.warn(f"map store {path}: the files of {len(changed)} sims changed since they were prepared (ids "
                       f"{first_ids(changed)}): they are prepared again", IngestWarning, stacklevel=3)
@@ -533,7 +539,7 @@ def _open_ingested(kind: str, path: Path, ensemble, sims, config: dict | None) -
     chunks = table.chunks()
     todo = {int(s): (chunks, int(p)) for p, s in enumerate(table.sims) if not table.complete[p]}
     stats = _input_stats(ensemble, list(todo))
-    if stats:
+    if stats or unrecorded:
         store.set_attrs(path, {"inputs": {**recorded, **stats}})
     return StoreReport(kind, path, unavailable=unavailable.tolist()), todo
 

@@ -54,7 +54,7 @@ def test_a_map_in_other_than_galactic_coordinates_is_an_error(tmp_path, sky, coo
         read_qu(path)
 
 
-@pytest.mark.parametrize("coordsys", ["GALACTIC", "G", "galactic ", None])
+@pytest.mark.parametrize("coordsys", ["GALACTIC", "G", "galactic ", "GAL", "", None])
 def test_galactic_or_unstated_coordinates_are_read(tmp_path, sky, coordsys):
     a = read_qu(write(tmp_path / "g.fits", sky, coordsys=coordsys))
     np.testing.assert_allclose(a.q, sky[1], rtol=1e-6, atol=1e-6 * np.abs(sky[1]).max())

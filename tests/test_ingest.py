@@ -291,6 +291,29 @@ def test_a_sim_of_a_killed_run_whose_file_changed_is_prepared_again(tmp_path, da
     assert f"the files of 1 sims changed since they were prepared (ids [{PAIRS[2]}])" in out.err
 
 
+def test_sims_held_without_a_record_of_their_files_are_recorded(tmp_path, datadir, capsys):
+    """A store whose sims have no record of their files (made by an earlier version) says so
+    once, records them, and notices a later change."""
+    from astropy.io import fits
+
+    data = tmp_path / "data"
+    shutil.copytree(datadir, data)
+    cfg = write_config(tmp_path / "a.yaml", run_config(data, {"cmb+noise": tmp_path / "maps.zarr"}))
+    assert cli.main(["ingest", cfg, "--quiet"]) == 0
+    group = zarr.open_group(tmp_path / "maps.zarr", mode="r+")
+    group.attrs["inputs"] = {k: v for k, v in group.attrs["inputs"].items() if k != str(PAIRS[3])}
+    assert cli.main(["ingest", cfg, "--quiet"]) == 0
+    out = capsys.readouterr()
+    assert "prepared 0 now" in out.out
+    assert f"1 sims were prepared without a record of their files (ids [{PAIRS[3]}])" in out.err
+    assert str(PAIRS[3]) in zarr.open_group(tmp_path / "maps.zarr", mode="r").attrs["inputs"]
+    with fits.open(data / planck.CMB_PATTERN.format(method="smica", k=PAIRS[3]), mode="update") as hdul:
+        hdul[1].data["Q_STOKES"] *= 1.5
+    assert cli.main(["ingest", cfg, "--quiet"]) == 0
+    out = capsys.readouterr()
+    assert "prepared 1 now" in out.out and "without a record" not in out.err
+
+
 def test_a_sim_of_an_implausible_amplitude_is_noted(tmp_path, datadir, capsys):
     """A CMB file in mK labelled K_CMB passes every check of its own columns, but its prepared
     map is some 1000 times the observed map's: noted, on the terminal and in the store."""
