@@ -38,6 +38,7 @@ def _executor(cfg, args):
 def _run_config(cfg, args, until: str | None = None, only: str | None = None) -> int:
     """Every step of ``cfg`` (or those ``until`` / ``only`` select), then the headline numbers."""
     from . import pipeline, runs
+    from .atomic import write_text
     from .config import dump_config
 
     steps = pipeline.steps_selected(until, only)
@@ -47,7 +48,7 @@ def _run_config(cfg, args, until: str | None = None, only: str | None = None) ->
             print(f"{task.step:<9} {task.target}: {what}", flush=True)
     if not resolved.exists() or resolved.read_text() != text:  # the settings of the steps that ran
         resolved.parent.mkdir(parents=True, exist_ok=True)
-        resolved.write_text(text)
+        write_text(resolved, text)
     if cfg.measure is not None and "report" in steps:
         print(_headline(runs.report_dir(cfg)))
     print(f"resolved config: {resolved}")
@@ -125,7 +126,9 @@ def _measure(args) -> int:
         written = pipeline.measure(ensemble, m.results, spec, group=m.group, chunk_size=args.chunk_size or m.chunk_size,
                                    executor=executor, config=runs.recorded(cfg, "generator", "measure"))
     if not args.quiet:
-        print(f"result store {m.results} group {m.group!r}: {ensemble.sims.size} sims, measured {len(written)} chunks")
+        none = "" if ensemble.observed() is not None else " (the maps have no observed map)"
+        print(f"result store {m.results} group {m.group!r}: {ensemble.sims.size} sims{none}, measured "
+              f"{len(written)} chunks")
     return 0
 
 
@@ -174,6 +177,8 @@ def _infer(args) -> int:
     from . import pipeline, report, runs
 
     cfg, results, group = _results_target(args)
+    if cfg is not None and group == cfg.measure.group:
+        runs.check_observed(cfg)
     ds = pipeline.infer(results, group, **_infer_options(args, cfg),
                         config=runs.recorded(cfg, "generator", "measure", "infer") if cfg else None)
     if not args.quiet:

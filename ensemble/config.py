@@ -18,10 +18,11 @@ import os
 import re
 from importlib.metadata import entry_points
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (BaseModel, ConfigDict, Field, ValidationError, field_validator, model_serializer,
+                      model_validator)
 
 from .conventions import GROUP_NAME, check_group_name
 
@@ -111,29 +112,57 @@ class SimRange(_Model):
 class SimulateConfig(_Model):
     store: Path
     sims: SimRange
-    chunk_size: int = Field(16, ge=1)
+    chunk_size: int = Field(16, ge=1, description="maps per chunk of the store; if given, at most the number "
+                            "of sims")
     observed: ObservedConfig | None = None
-
-
-class ThresholdsConfig(_Model):
-    """Either explicit centres ``nu`` (with ``dnu``) or ``num`` uniform centres in
-    [start, stop] (bin width: their spacing unless ``dnu``)."""
-
-    nu: list[float] | None = None
-    start: float = -2.0
-    stop: float = 2.0
-    num: int = Field(33, ge=1)
-    dnu: float | None = Field(None, gt=0.0)
 
     @model_validator(mode="after")
     def _check(self):
-        if self.nu is not None and self.dnu is None:
-            raise ValueError("dnu is required with explicit nu")
+        n = len(self.sims.ids())
+        if "chunk_size" in self.model_fields_set and self.chunk_size > n:  # (the default may: stores grow)
+            raise ValueError(f"chunk_size {self.chunk_size} exceeds the number of sims, {n} "
+                             f"(sims {self.sims.start}-{self.sims.stop - 1}): give chunk_size at most {n}")
+        return self
+
+
+_Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+_UNIFORM = ("start", "stop", "num")
+"""The keys of uniform thresholds, not used with explicit ``nu``."""
+
+
+class ThresholdsConfig(_Model):
+    """Either explicit centres ``nu`` (strictly increasing, with ``dnu``) or ``num`` uniform
+    centres in [start, stop] (bin width: their spacing unless ``dnu``)."""
+
+    nu: list[_Finite] | None = Field(None, min_length=1)
+    start: _Finite = -2.0
+    stop: _Finite = 2.0
+    num: int = Field(33, ge=1)
+    dnu: _Finite | None = Field(None, gt=0.0)
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.nu is not None:
+            given = [k for k in _UNIFORM if k in self.model_fields_set]
+            if given:
+                raise ValueError(f"{', '.join(given)}: not used with explicit nu (give nu and dnu, or start, "
+                                 f"stop and num)")
+            if any(b <= a for a, b in zip(self.nu, self.nu[1:])):
+                raise ValueError(f"nu must be strictly increasing, got {self.nu}")
+            if self.dnu is None:
+                raise ValueError("dnu is required with explicit nu")
         if self.nu is None and self.num == 1 and self.dnu is None:
             raise ValueError("num: 1 threshold needs dnu (the bin width cannot come from a spacing)")
         if self.nu is None and self.num > 1 and not self.stop > self.start:
             raise ValueError(f"stop ({self.stop}) must exceed start ({self.start})")
         return self
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler) -> dict:
+        """The keys in use only (a dump loads back)."""
+        unused = _UNIFORM if self.nu is not None else ("nu",)
+        return {k: v for k, v in handler(self).items() if k not in unused}
 
 
 class PatchesConfig(_Model):
@@ -152,6 +181,11 @@ class PatchesConfig(_Model):
         return self
 
 
+_MASK_KEYS = {"latitude_deg": ("galactic-cut",), "path": ("file", "fits"), "column": ("fits",),
+              "threshold": ("fits",)}
+"""The mask keys that only some kinds use."""
+
+
 class MaskConfig(_Model):
     """``full-sky``; ``galactic-cut`` (|b| ≥ latitude_deg, 0 ≤ latitude_deg < 90; 0 is the
     full sky); ``file`` (a ``.npy`` bool or 0/1 RING map at the maps' Nside); ``fits`` (a
@@ -163,13 +197,27 @@ class MaskConfig(_Model):
     path: Path | None = None
     column: int = Field(0, ge=0)
     threshold: float = Field(0.5, gt=0.0, le=1.0)
-    weights: Literal["exponential", "uniform"] = "exponential"
+    weights: Literal["exponential", "least-squares", "uniform"] = Field(
+        "exponential", description="D weights (least-squares: for masks without positive weights)")
 
     @model_validator(mode="after")
     def _check(self):
+        given = [k for k in self._unused() if k in self.model_fields_set]
+        if given:
+            raise ValueError(f"mask kind {self.kind} does not use {', '.join(given)} ("
+                             + "; ".join(f"{k}: kind {' or '.join(_MASK_KEYS[k])}" for k in given) + ")")
         if self.kind in ("file", "fits") and self.path is None:
             raise ValueError(f"mask kind {self.kind} needs a path")
         return self
+
+    def _unused(self) -> list[str]:
+        return [k for k, kinds in _MASK_KEYS.items() if self.kind not in kinds]
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler) -> dict:
+        """The keys of its kind only (a dump loads back)."""
+        unused = self._unused()
+        return {k: v for k, v in handler(self).items() if k not in unused}
 
 
 class MeasureConfig(_Model):
@@ -376,6 +424,27 @@ class RunConfig(_Model):
             raise ValueError("source.kind: the kinds are the keys of ingest.stores")
         return self
 
+    @model_validator(mode="after")
+    def _check_observed(self):
+        """The observed map must not be one of the simulations it is compared with."""
+        sim = self.simulate
+        if sim is None or sim.observed is None:
+            return self
+        seed = sim.observed.root_seed if sim.observed.root_seed is not None else self.generator.root_seed
+        if seed != self.generator.root_seed:
+            return self
+        ranges = [("sims", sim.sims)]
+        m = self.measure
+        if m is not None and m.sims is not None and (m.source == "stream" or m.store in (None, sim.store)):
+            ranges.append(("measure.sims", m.sims))
+        for name, ids in ranges:
+            if sim.observed.sim in ids.ids():
+                raise ValueError(
+                    f"simulate.observed: with root_seed {seed} (the generator's) and sim {sim.observed.sim} it is "
+                    f"drawn from simulation {sim.observed.sim} of the ensemble ({name} {ids.start}-{ids.stop - 1}): "
+                    f"give observed.root_seed another seed, or an observed.sim outside the ensemble")
+        return self
+
 
 _VARIABLE = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 
@@ -422,11 +491,28 @@ def parse_config(data, where: str, base: str | Path | None = None) -> RunConfig:
     try:
         cfg = RunConfig.model_validate(_expand(data, ""))
     except ValidationError as exc:
-        lines = [f"  {'.'.join(map(str, e['loc'])) or '(top)'}: {e['msg']}" for e in exc.errors()]
+        lines = [f"  {'.'.join(map(str, e['loc']))}: {e['msg']}" if e["loc"] else
+                 f"  {e['msg'].removeprefix('Value error, ')}" for e in exc.errors()]
         raise ValueError(f"config {where}: invalid\n" + "\n".join(lines)) from None
     except ValueError as exc:
         raise ValueError(f"config {where}: invalid\n{exc}") from None
     return cfg if base is None else _rebased(cfg, Path(base))
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """A safe loader that refuses a mapping key given twice (safe_load keeps the last)."""
+
+    def construct_mapping(self, node, deep=False):
+        lines = {}
+        for key_node, _ in node.value:
+            if not isinstance(key_node, yaml.ScalarNode) or key_node.tag == "tag:yaml.org,2002:merge":
+                continue
+            key, line = self.construct_object(key_node), key_node.start_mark.line + 1
+            if key in lines:
+                raise yaml.constructor.ConstructorError(problem=f"key {key!r} given twice (lines {lines[key]} and "
+                                                        f"{line})", problem_mark=key_node.start_mark)
+            lines[key] = line
+        return super().construct_mapping(node, deep)
 
 
 def load_config(path: str | Path, base: str | Path | None = None) -> RunConfig:
@@ -434,7 +520,7 @@ def load_config(path: str | Path, base: str | Path | None = None) -> RunConfig:
     base: the folder relative paths are taken from (default: the current directory)."""
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = yaml.load(path.read_text(), Loader=_UniqueKeyLoader) or {}
     except OSError as exc:
         raise ValueError(f"config {path}: cannot read ({exc})") from exc
     except yaml.YAMLError as exc:
@@ -445,7 +531,8 @@ def load_config(path: str | Path, base: str | Path | None = None) -> RunConfig:
 
 
 def dump_config(cfg: RunConfig) -> str:
-    """The resolved configuration (every default filled in) as YAML."""
+    """The resolved configuration (every default filled in, but the mask and threshold keys not
+    in use) as YAML; it loads back."""
     return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
 
 

@@ -143,3 +143,13 @@ class MapStore:
             raise ValueError(f"map store {self.path}: its observed map does not match its recorded hash (a write "
                              "that did not finish, or a lost chunk); rerun the command that built it to rewrite it")
         return held
+
+
+def noise_store(path, nside: int, maps) -> MapStore:
+    """The noise-only map store at ``path``, refused unless at ``nside``, the Nside of the maps
+    ``maps`` (a label) whose noise it is."""
+    noise = MapStore(path)
+    if noise.nside != nside:
+        raise ValueError(f"noise store {path}: Nside {noise.nside}, but the maps ({maps}) are Nside {nside}; give a "
+                         f"noise store at Nside {nside}")
+    return noise

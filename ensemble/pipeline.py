@@ -29,7 +29,7 @@ from typing import Callable, Iterator
 import numpy as np
 import xarray as xr
 
-from . import store
+from . import atomic, store
 from .compute import Executor, Interrupted, check_memory, ingest_task_bytes, task_bytes
 from .measurement import MAX_MAPS, MeasurementSpec, measure_batch
 from .conventions import PROVENANCE_KEYS, check_group_name, default_lmax, digest, first_ids, jsonable
@@ -166,12 +166,12 @@ def _measure_observed(ensemble, spec: MeasurementSpec, results: Path, group: str
     content hash); a changed observed map is measured again, with a warning. True if it was
     measured."""
     observed = ensemble.observed()
+    part = results / group / "observed"
     if observed is None:
         return False
     maps, obs_attrs = observed
     maps = np.asarray(maps, dtype=np.float32)
     sha = digest(maps)
-    part = results / group / "observed"
     if (part / "zarr.json").exists():
         held = store.read_attrs(results, f"{group}/observed")
         if held.get("observed_sha256") == sha and store.same_attrs(held, spec.attrs()):
@@ -298,8 +298,9 @@ def report(results, group: str | None, out, *, maps=None, footprint=None, spectr
             infer(results, name, **options, config=config)
     spec = None if maps is None else spectra(results, group, maps, footprint, nsims=spectra_sims,
                                              apodization_deg=apodization_deg, noise=noise)
+    skipped = reports.spectra_skipped(maps) if maps is not None else None
     return reports.write_report(results, group, out, spectra=spec, footprint=footprint, alpha_nu=alpha_nu,
-                                noise_group=noise_group, config_text=config_text,
+                                noise_group=noise_group, config_text=config_text, notes=[skipped] if skipped else [],
                                 stores={label: path for label, path in (("maps", maps), ("noise maps", noise)) if path})
 
 
@@ -613,7 +614,7 @@ def sensitivity(out, *, dust=None, dust_fwhm_arcmin: float = 5.0, anisotropy: fl
              "D": float(result.D.sel(gamma=g, result="value")), "D_p": float(result.D.sel(gamma=g, result="p"))}
             for g in result.gamma.values]
     summary = {"signal": source, "fsky": footprint.fsky, "nsims": nsims, "rows": rows}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    atomic.write_text(out / "summary.json", json.dumps(summary, indent=2))
     return summary
 
 
@@ -679,11 +680,34 @@ def inference_current(results, group: str, options: dict) -> bool:
     return int(held.nsim) == nsim and store.same_attrs(held.attrs, expect)
 
 
+def _check_spectra_maps(results, group: str, maps) -> None:
+    """ValueError unless the map store ``maps`` is one ``results``/``group`` was measured from:
+    the same observed map, and the attrs the group records of its maps."""
+    from . import query
+    from .ensembles import MapStore
+
+    measured = query.open_part(results, group, "observed").attrs.get("observed_sha256")
+    held = store.observed_map(maps)
+    if measured and held and held[1].get("observed_sha256") != measured:
+        raise ValueError(f"map store {maps} holds another observed map than the one measured in {results}/{group} "
+                         f"(sha256 {held[1].get('observed_sha256', '?')[:12]} against {measured[:12]}); give the "
+                         "map store the group was measured from")
+    recorded = query.open_part(results, group, "sims").attrs
+    mine = MapStore(maps).attrs()
+    differ = store.differences(recorded, {k: v for k, v in mine.items() if k in recorded})
+    if differ:
+        raise ValueError(f"map store {maps} holds other maps than those measured in {results}/{group}: "
+                         + ", ".join(f"{k} {want!r} in the store, {have!r} in the results" for k, have, want in differ)
+                         + "; give the map store the group was measured from")
+
+
 def spectra_current(results, group: str, maps, footprint, *, nsims: int = 100, apodization_deg: float = 5.0,
                     noise=None) -> bool:
-    """True if ``<group>/spectra`` holds the spectra :func:`spectra` would compute."""
+    """True if ``<group>/spectra`` holds the spectra :func:`spectra` would compute (an error
+    if ``maps`` is not a store the group was measured from)."""
     from . import report as reports
 
+    _check_spectra_maps(results, group, maps)
     if not (Path(results) / group / "spectra" / "zarr.json").exists():
         return False
     footprint = reports.checked_footprint(results, group, footprint)
@@ -692,23 +716,19 @@ def spectra_current(results, group: str, maps, footprint, *, nsims: int = 100, a
 
 
 def spectra(results, group: str, maps, footprint, *, nsims: int = 100, apodization_deg: float = 5.0,
-            noise=None) -> xr.Dataset:
+            noise=None) -> xr.Dataset | None:
     """The EE spectra of the map store ``maps`` (:func:`ensemble.report.spectra`) and, with a
     noise-only map store ``noise``, the data's γ, written to ``<group>/spectra`` unless it holds
-    them for these settings and maps already. Returns them."""
-    from . import query
+    them for these settings and maps already. Returns them, or None (writing nothing) if the
+    maps' lmax is too low for any band (:func:`ensemble.report.spectra_skipped`)."""
     from . import report as reports
 
-    measured = query.open_part(results, group, "observed").attrs.get("observed_sha256")
-    held = store.observed_map(maps)
-    if measured and held and held[1].get("observed_sha256") != measured:
-        raise ValueError(f"map store {maps} holds another observed map than the one measured in {results}/{group} "
-                         f"(sha256 {held[1].get('observed_sha256', '?')[:12]} against {measured[:12]}); give the "
-                         "map store the group was measured from")
     if nsims < 2:
         raise ValueError(f"spectra of {nsims} simulations: expected at least 2")
     options = {"nsims": nsims, "apodization_deg": apodization_deg, "noise": noise}
     if not spectra_current(results, group, maps, footprint, **options):
+        if reports.spectra_skipped(maps) is not None:
+            return None
         footprint = reports.checked_footprint(results, group, footprint)
         settings = reports.spectra_settings(maps, footprint, nsims, apodization_deg, noise)
         ds = reports.spectra(maps, footprint, nsims=nsims, apodization_deg=apodization_deg, noise=noise)
@@ -725,7 +745,9 @@ def report_current(results, group: str, out, *, maps=None, footprint=None, spect
     from . import report as reports
 
     options = {"nsims": spectra_sims, "apodization_deg": apodization_deg, "noise": noise}
-    if maps is not None and not spectra_current(results, group, maps, footprint, **options):
-        return False
-    spec = None if maps is None else spectra(results, group, maps, footprint, **options)
+    spec = None
+    if maps is not None and reports.spectra_skipped(maps) is None:
+        if not spectra_current(results, group, maps, footprint, **options):
+            return False
+        spec = spectra(results, group, maps, footprint, **options)
     return reports.is_current(results, group, out, spectra=spec, noise_group=noise_group, config_text=config_text)

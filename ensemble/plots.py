@@ -208,8 +208,11 @@ def local_figure(result: xr.Dataset, name: str = "alpha_local", nu: float = 0.0)
 
 
 def save(ax, path: str | Path) -> Path:
-    """Write the figure holding ``ax`` to ``path`` (PNG or PDF)."""
+    """Write the figure holding ``ax`` to ``path`` (PNG or PDF), whole (:mod:`ensemble.atomic`)."""
+    from .atomic import replacing
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    ax.figure.savefig(path, dpi=120)
+    with replacing(path) as f:
+        ax.figure.savefig(f, format=path.suffix.lstrip("."), dpi=120)
     return path

@@ -64,7 +64,8 @@ def open_part(path, group: str | None = None, part: str = "inference") -> xr.Dat
     have = groups(path)[group]
     if part not in have:
         hint = {"inference": " (run `ensemble infer` first)",
-                "observed": " (its measurement did not finish: rerun `ensemble measure`)"}.get(part, "")
+                "observed": " (rerun `ensemble measure`: it completes a measurement that did not finish, "
+                             "or says that the maps measured have no observed map)"}.get(part, "")
         raise ValueError(f"result store {path} group {group!r}: no part {part!r}{hint} (have: {have})")
     return xr.open_zarr(path, group=f"{group}/{part}", consolidated=False)
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-from . import inference, query, sphere, statistics, store
+from . import atomic, inference, query, sphere, statistics, store
 from .conventions import default_lmax, jsonable
 
 
@@ -89,14 +89,38 @@ def tables(result: xr.Dataset) -> str:
     return query.to_table(result[names]) + "\n" + (query.to_table(result[local]) + "\n" if local else "")
 
 
+def _band_width(nside: int) -> int:
+    return max(4, nside // 8)
+
+
 def _bands(nside: int, lmax: int):
     """D_l bands of width ≈ Nside/8 from l = 2 covering every l up to ``lmax`` (the last one
     wider), so that no power is left out of the MASTER model."""
     from .powerspec import Bins
 
-    width = max(4, nside // 8)
+    width = _band_width(nside)
     starts = np.arange(2, lmax - width + 2, width)
     return Bins(tuple(starts), (*(starts[1:] - 1), lmax), dl=True)
+
+
+def _resolution(ds: xr.Dataset) -> tuple[int, int]:
+    """``(nside, lmax)`` of the maps of a map store."""
+    nside = sphere.npix_to_nside(ds.maps.shape[-1])
+    return nside, int(ds.attrs.get("lmax") or default_lmax(nside))
+
+
+def spectra_skipped(maps_path) -> str | None:
+    """Why the map store ``maps_path`` has no EE spectra (its lmax, or 2·Nside, below the end
+    of the first band of :func:`_bands`), or None if it has."""
+    return _too_low(maps_path, *_resolution(store.open_dataset(maps_path)))
+
+
+def _too_low(maps_path, nside: int, lmax: int) -> str | None:
+    least = 1 + _band_width(nside)
+    if lmax >= least and 2 * nside >= least:
+        return None
+    return (f"no EE spectra: map store {maps_path} has lmax {lmax} at Nside {nside}; their first band (l = "
+            f"2..{least}) needs an lmax and a 2*Nside of at least {least}")
 
 
 def spectra(maps_path, mask, *, nsims: int = 100, apodization_deg: float = 5.0, noise=None) -> xr.Dataset:
@@ -108,14 +132,16 @@ def spectra(maps_path, mask, *, nsims: int = 100, apodization_deg: float = 5.0, 
     against each of its first ``nsims`` sims (``gamma``, ``gamma_median``,
     :func:`ensemble.powerspec.signal_to_noise_of_sum`)."""
     from .beams import gaussian_beam
+    from .ensembles import noise_store
     from .powerspec import ensemble_spectra, signal_to_noise_of_sum
 
     observed = store.observed_map(maps_path)
     if observed is None:
         raise ValueError(f"map store {maps_path}: no observed map to compare with the simulations")
     ds = store.open_dataset(maps_path)
-    nside = sphere.npix_to_nside(ds.maps.shape[-1])
-    lmax = int(ds.attrs.get("lmax") or default_lmax(nside))
+    nside, lmax = _resolution(ds)
+    if (reason := _too_low(maps_path, nside, lmax)) is not None:
+        raise ValueError(reason)
     bl = gaussian_beam(float(ds.attrs.get("fwhm_arcmin", 0.0)), lmax, spin=2)
     sims = ds.maps.isel(sim=np.flatnonzero(ds.complete.values)[:nsims])
     data = xr.DataArray(observed[0], dims=ds.maps.dims[1:])
@@ -123,8 +149,8 @@ def spectra(maps_path, mask, *, nsims: int = 100, apodization_deg: float = 5.0, 
                            data=data)
     out = out.isel(band=out.l_max.values <= 2 * nside).compute()
     if noise is not None:
-        noise_maps = store.open_dataset(noise).maps
-        noise_maps = noise_maps.isel(sim=np.flatnonzero(store.open_dataset(noise).complete.values)[:nsims])
+        noise = noise_store(noise, nside, maps_path)
+        noise_maps = store.open_dataset(noise.path).maps.isel(sim=noise.positions[:nsims])
         gamma = signal_to_noise_of_sum(data.sel(field="u") if "field" in data.coords else data[0],
                                        noise_maps.isel(field=0).compute(), mask)
         out = out.assign(gamma=gamma.gamma.rename(sim="noise_sim"), gamma_median=gamma.gamma_median)
@@ -219,15 +245,15 @@ def _noise_figure(results, noise_group: str):
 
 def write_report(results, group: str | None, out, *, spectra: xr.Dataset | None = None, footprint=None,
                  alpha_nu: float = 0.0, noise_group: str | None = None, config_text: str | None = None,
-                 stores: dict | None = None) -> list[Path]:
+                 stores: dict | None = None, notes=()) -> list[Path]:
     """PNG figures, ``summary.json`` / ``summary.txt``, ``tables.txt`` and ``report.html`` of
     ``results``/``group`` in ``out``.
 
     Needs ``<group>/inference`` and every sim measured. spectra: from :func:`spectra` (their
     figure); footprint: the mask (its figure); noise_group: a group of noise-only simulations
     measured alike (their D histogram); config_text: the resolved config; stores: ``{label:
-    map store}`` whose provenance the page lists; alpha_nu: the threshold of the Beta-fit
-    figure. Returns the paths written."""
+    map store}`` whose provenance the page lists; notes: lines the page shows first (e.g. why
+    it has no spectra); alpha_nu: the threshold of the Beta-fit figure. Returns the paths written."""
     from . import plots
 
     group = query.resolve_group(results, group)
@@ -239,6 +265,7 @@ def write_report(results, group: str | None, out, *, spectra: xr.Dataset | None 
     inference.require_complete(sims)
     sims = sims[[s.name for s in statistics.inferred() if s.name in sims.data_vars]].load()
     out = Path(out)
+    store.check_outside_stores(out, "report folder")
     (out / "report.html").unlink(missing_ok=True)  # written last: a report cut short is not current
     figures = {**_figures(result, sims, alpha_nu), **_sky_maps(observed)}
     noise = None
@@ -256,16 +283,15 @@ def write_report(results, group: str | None, out, *, spectra: xr.Dataset | None 
               **{label: store.open_dataset(path).attrs for label, path in (stores or {}).items()}}
     texts = {"summary.json": json.dumps(numbers, indent=1) + "\n", "summary.txt": _summary_text(numbers),
              "tables.txt": tables(result), **({"config.yaml": config_text} if config_text else {}),
-             "report.html": html_page(f"{results}/{group}", numbers, result, written, config_text, inputs)}
-    for name, text in texts.items():
-        (out / name).write_text(text)
-    return [*written, *(out / name for name in texts)]
+             "report.html": html_page(f"{results}/{group}", numbers, result, written, config_text, inputs, notes)}
+    return [*written, *(atomic.write_text(out / name, text) for name, text in texts.items())]
 
 
 def is_current(results, group: str, out, *, spectra: xr.Dataset | None = None, noise_group: str | None = None,
                config_text: str | None = None) -> bool:
     """True if ``out`` holds the report of ``results``/``group`` as it is now: its page, and
-    its summary and config equal to those the inputs give."""
+    its summary and config equal to those the inputs give (each file is written whole,
+    :mod:`ensemble.atomic`, so one that exists is complete)."""
     out = Path(out)
     if not all((out / name).exists() for name in ("report.html", "summary.json")):
         return False
@@ -368,12 +394,13 @@ def page(title: str, sections: dict) -> str:
 
 
 def html_page(title: str, numbers: dict, result: xr.Dataset, figures: list[Path], config_text: str | None,
-              inputs: dict) -> str:
-    """The report's page: the headline numbers, every per-threshold table, every figure, the
-    resolved config and the provenance of every input (``{label: attrs}``)."""
+              inputs: dict, notes=()) -> str:
+    """The report's page: the ``notes``, the headline numbers, every per-threshold table, every
+    figure, the resolved config and the provenance of every input (``{label: attrs}``)."""
     import html
 
     return page(title, {
+        "Notes": "".join(f"<p>{html.escape(note)}</p>" for note in notes),
         "Headline numbers": _table((), ((label, numbers[key]) for key, label in _headline(numbers)), keys=True),
         "Per threshold": "".join(_threshold_table(result, s.name) for s in statistics.inferred()
                                  if s.name in result.data_vars and result[s.name].dims == ("nu", "result")),
@@ -390,7 +417,5 @@ def write_sensitivity_page(out, summary: dict) -> Path:
     rows = summary["rows"]
     numbers = _table(list(rows[0]), (r.values() for r in rows))
     study = _table((), ((k, v) for k, v in summary.items() if k != "rows"), keys=True)
-    path = out / "report.html"
-    path.write_text(page(f"sensitivity study: {summary['signal']}",
-                         {"Per noise level": numbers, "Figures": _images(sorted(out.glob("*.png"))), "Study": study}))
-    return path
+    return atomic.write_text(out / "report.html", page(f"sensitivity study: {summary['signal']}", {
+        "Per noise level": numbers, "Figures": _images(sorted(out.glob("*.png"))), "Study": study}))

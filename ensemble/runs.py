@@ -7,7 +7,7 @@ import inspect
 from pathlib import Path
 
 from .config import GeneratorConfig, MaskConfig, MeasureConfig, RunConfig, ThresholdsConfig
-from .ensembles import Generated, MapStore
+from .ensembles import Generated, MapStore, noise_store
 
 
 def generator(cfg: GeneratorConfig):
@@ -79,6 +79,21 @@ def measured_ids(cfg: RunConfig) -> list[int] | None:
     range), or None: every sim of its map store. Inference uses the same."""
     sims = cfg.measure.sims or (cfg.simulate.sims if cfg.simulate and cfg.measure.source == "stream" else None)
     return None if sims is None else list(sims.ids())
+
+
+def check_observed(cfg: RunConfig) -> None:
+    """ValueError if the measure section's group has no observed map because its maps have
+    none (rather than because its measurement did not finish)."""
+    from . import query
+
+    m = cfg.measure
+    if "observed" in query.groups(m.results).get(m.group, ["observed"]) or measured_ensemble(cfg).observed():
+        return
+    path = measured_store(cfg)
+    unset = " (simulate.observed is not set)" if cfg.simulate is not None and cfg.simulate.observed is None and (
+        path is None or path == cfg.simulate.store) else ""
+    raise ValueError(f"{f'map store {path}' if path else 'the streamed generator'} has no observed map{unset}; infer "
+                     "compares an observed map with the sims")
 
 
 def measured_ensemble(cfg: RunConfig):
@@ -200,13 +215,15 @@ def _map_tasks(cfg: RunConfig, executor) -> list:
 def _result_tasks(cfg: RunConfig, executor) -> list:
     """measure and infer of the group and of the noise-only group; the spectra; the report."""
     from . import pipeline
+    from . import report as reports
     from .config import dump_config
     from .pipeline import Task
 
     m, rep, out = cfg.measure, cfg.report, []
     ensembles = {m.group: lambda: measured_ensemble(cfg)}
     if m.noise_store is not None:
-        ensembles[m.noise_group] = lambda: MapStore(m.noise_store)
+        ensembles[m.noise_group] = lambda: noise_store(m.noise_store, measured_ensemble(cfg).nside,
+                                                       measured_store(cfg) or "streamed")
     for group, ensemble in ensembles.items():
         def measure(group=group, ensemble=ensemble) -> str | None:
             ens = ensemble()
@@ -217,9 +234,14 @@ def _result_tasks(cfg: RunConfig, executor) -> list:
     options = {**cfg.infer.model_dump(), "sims": measured_ids(cfg)}
     for group in ensembles:
         chosen = options if group == m.group else {**options, "sims": None}
-        out.append(Task("infer", f"{m.results}/{group}",
-                        _said("inferred", pipeline.infer, m.results, group, **chosen,
-                              config=recorded(cfg, "generator", "measure", "infer")),
+
+        def infer(group=group, chosen=chosen) -> str:
+            if group == m.group:
+                check_observed(cfg)
+            pipeline.infer(m.results, group, **chosen, config=recorded(cfg, "generator", "measure", "infer"))
+            return "inferred"
+
+        out.append(Task("infer", f"{m.results}/{group}", infer,
                         lambda group=group, chosen=chosen: pipeline.inference_current(m.results, group, chosen)))
     maps = spectra_maps(cfg)
 
@@ -227,9 +249,13 @@ def _result_tasks(cfg: RunConfig, executor) -> list:
         return footprint(m.mask, MapStore(maps).nside if maps is not None else cfg.generator.nside)
 
     spectra = {"nsims": rep.spectra_sims, "apodization_deg": rep.apodization_deg, "noise": m.noise_store}
+
+    def compute_spectra() -> str:
+        done = pipeline.spectra(m.results, m.group, maps, mask(), **spectra)
+        return "computed" if done is not None else reports.spectra_skipped(maps)
+
     if maps is not None:
-        out.append(Task("spectra", f"{m.results}/{m.group}/spectra",
-                        lambda: _said("computed", pipeline.spectra, m.results, m.group, maps, mask(), **spectra)(),
+        out.append(Task("spectra", f"{m.results}/{m.group}/spectra", compute_spectra,
                         lambda: pipeline.spectra_current(m.results, m.group, maps, mask(), **spectra)))
     where = (m.results, m.group, report_dir(cfg))
     shown = {"maps": maps, "spectra_sims": rep.spectra_sims, "apodization_deg": rep.apodization_deg,

@@ -133,9 +133,19 @@ def _exiting(lock: Path) -> bool:
         return False
 
 
+def check_outside_stores(path, label: str) -> None:
+    """ValueError if ``path`` (``label``: what it is, e.g. "result store") is inside a zarr
+    store (a parent folder holding ``zarr.json`` or ``.zgroup``): zarr would take what is
+    written there for a broken part of that store."""
+    for parent in Path(path).absolute().parents:
+        if (parent / "zarr.json").exists() or (parent / ".zgroup").exists():
+            raise ValueError(f"{label} {path} is inside the zarr store {parent}; choose a path outside it")
+
+
 def _check_kind(path: Path, kind: str | None) -> None:
-    """ValueError if ``path`` is a file, a folder that is not a zarr store, or a store of the
-    other kind (``kind``: "map", "result" or None for any)."""
+    """ValueError if ``path`` is a file, a folder that is not a zarr store, a store of the
+    other kind (``kind``: "map", "result" or None for any), or inside another zarr store."""
+    check_outside_stores(path, {"map": "map store", "result": "result store"}.get(kind, "store"))
     if path.is_file():
         raise ValueError(f"{path} is a file, not a store; choose another path")
     if not path.is_dir():
@@ -211,7 +221,7 @@ def _remove_temporaries(path: Path) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _differences(stored: dict, expect: dict) -> list[tuple[str, object, object]]:
+def differences(stored: dict, expect: dict) -> list[tuple[str, object, object]]:
     """``(key, stored, expected)`` for every key of ``expect`` but the provenance keys whose
     stored value (for a key a store may predate, :data:`~ensemble.conventions.ADDED_ATTRS`)
     differs."""
@@ -229,7 +239,7 @@ def _differences(stored: dict, expect: dict) -> list[tuple[str, object, object]]
 
 def same_attrs(stored: dict, expect: dict) -> bool:
     """True if ``stored`` holds every non-provenance key of ``expect`` with its value."""
-    return not _differences(stored, expect)
+    return not differences(stored, expect)
 
 
 HASHED = {"model_cl": "the spectrum of the maps, with their beam and pixel window: the generator's spectrum, "
@@ -242,7 +252,7 @@ HASHED = {"model_cl": "the spectrum of the maps, with their beam and pixel windo
 def check_attrs(label: str, stored: dict, expect: dict) -> None:
     """StoreMismatch naming the first key of ``expect`` (but the provenance keys) whose
     stored value differs (and, for a hash, the settings it stands for)."""
-    for key, have, want in _differences(stored, expect)[:1]:
+    for key, have, want in differences(stored, expect)[:1]:
         hint = HASHED.get(key.removesuffix("_sha256")) if key.endswith("_sha256") else None
         raise StoreMismatch(f"{label}: {key}{f' ({hint})' if hint else ''} is {have!r} in the store but the run asks "
                             f"for {want!r}; use another store (or group) for other settings")

@@ -85,5 +85,5 @@ def _exponential_weights(q: np.ndarray, tol: float, max_iter: int) -> np.ndarray
     raise WeightsError(
         f"no positive D weights exist for this mask ({q.shape[0]} pixels): Newton iteration on "
         "w = exp(λ·Q) did not converge (the mask's pixels do not surround the origin in Q space); "
-        "use method='least-squares' or a larger mask"
+        "use method='least-squares' (config: measure.mask.weights: least-squares) or a larger mask"
     )

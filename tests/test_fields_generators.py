@@ -97,7 +97,8 @@ def test_the_observed_map_is_made_like_the_simulations(tmp_path, capsys):
     assert np.isfinite(store.open_dataset(tmp_path / "results.zarr", "v/observed").V2.values).all()
 
     cfg["simulate"] = {**cfg["simulate"], "store": str(tmp_path / "other.zarr"),
-                       "observed": {"kind": "planted", "params": {"strength": 1.0, "second_derivatives": False}}}
+                       "observed": {"kind": "planted", "root_seed": 1,
+                                    "params": {"strength": 1.0, "second_derivatives": False}}}
     path.write_text(yaml.safe_dump(cfg))
     with pytest.raises(ValueError, match=r"the observed map's generator draws fields \['u', 'u_theta', 'u_phi'\], "
                                          r"the simulations' \['u', .*'u_theta_phi'\]"):

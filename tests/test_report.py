@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from ensemble import beams, cli, generators, pipeline, powerspec, query, report
+from ensemble import beams, cli, generators, pipeline, powerspec, query, report, store
 from ensemble.ensembles import Generated
 from tests.test_query import GROUP, NSIDE, NSIM, build_store
 
@@ -106,3 +106,58 @@ def test_report_options_are_checked(reported, tmp_path, capsys):
         assert cli.main(["report", str(results), "--out", str(tmp_path / "r"), *extra, "--quiet"]) == 2
         assert message in capsys.readouterr().err, extra
 
+
+
+def test_a_report_cut_short_by_a_full_disk_is_not_current(reported, tmp_path):
+    """Every output is written whole: a write that fails (here at a file-size limit, as on a
+    full disk) leaves no part of the page, the error names it, and the next report writes it."""
+    import resource
+    import subprocess
+    import sys
+
+    config, _, _ = reported
+    out = tmp_path / "cut"
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (150_000, 150_000))  # the figures fit, the page does not
+
+    args = ["report", str(config), "--out", str(out), "--spectra-sims", str(SPECTRA_SIMS), "--quiet"]
+    proc = subprocess.run([sys.executable, "-m", "ensemble.cli", *args], preexec_fn=limit, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 2 and f"{out / 'report.html'}: File too large" in proc.stderr, proc.stderr
+    assert not (out / "report.html").exists() and not list(out.glob(".*"))  # nor a temporary file
+    assert cli.main(args) == 0
+    assert (out / "report.html").read_text().endswith("</html>\n")
+
+
+def test_spectra_of_another_map_store_are_refused(reported, tmp_path, capsys):
+    """A map store of the same observed map but other simulations (another root_seed) is not
+    the one the results were measured from."""
+    import yaml
+
+    config, results, _ = reported
+    run = yaml.safe_load(config.read_text())
+    run["generator"]["root_seed"] = 8
+    run["simulate"].update(store=str(tmp_path / "other.zarr"), sims={"start": 0, "stop": 4}, chunk_size=4)
+    other_config = tmp_path / "other.yaml"
+    other_config.write_text(yaml.safe_dump(run))
+    assert cli.main(["simulate", str(other_config), "--quiet"]) == 0
+    held = store.read_attrs(results, f"{GROUP}/spectra")["created"]
+    code = cli.main(["report", str(results), "--out", str(tmp_path / "r"), "--maps", str(tmp_path / "other.zarr"),
+                     "--galactic-cut", "12.7", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "holds other maps than those measured" in err and "root_seed 8 in the store, 7 in the " \
+        "results" in err, err
+    assert store.read_attrs(results, f"{GROUP}/spectra")["created"] == held
+
+
+def test_a_noise_store_of_another_nside_is_refused(reported, tmp_path):
+    """γ needs noise maps at the maps' Nside: one line, not an IndexError."""
+    _, results, _ = reported
+    gen = generators.GaussianSI(generators.toy_spectrum(23), 8, root_seed=3)
+    pipeline.simulate(Generated(gen, range(4)), tmp_path / "noise8.zarr")
+    from ensemble import masks
+
+    footprint = masks.Footprint(masks.galactic_cut(NSIDE, 12.7))
+    with pytest.raises(ValueError, match=r"noise store .*noise8.zarr: Nside 8, but the maps .* are Nside 32"):
+        report.spectra(results.parent / "maps.zarr", footprint, nsims=4, noise=tmp_path / "noise8.zarr")

@@ -203,3 +203,64 @@ def test_run_with_patches_reports_where(tmp_path):
     assert numbers["alpha_transported_global_p"] < 0.05  # the planted sky is anisotropic everywhere
     page = (out / "report.html").read_text()
     assert "Per patch" in page and "whole-sky p" in page
+
+
+SMALL = {**RUN, "simulate": {**RUN["simulate"], "sims": {"start": 0, "stop": 16}}}
+"""The run of :data:`RUN` with 16 sims."""
+
+
+def test_maps_without_an_observed_map_are_named(tmp_path, capsys):
+    """Without simulate.observed the run says that the maps have no observed map (not that the
+    measurement did not finish), and so do `ensemble infer` and `ensemble measure` of the config."""
+    simulate = {k: v for k, v in SMALL["simulate"].items() if k != "observed"}
+    config = write_config(tmp_path, {**SMALL, "simulate": simulate})
+    assert cli.main(["run", str(config), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert (f"error: map store {tmp_path / 'maps.zarr'} has no observed map (simulate.observed is not set); infer "
+            "compares an observed map with the sims") in err, err
+    assert cli.main(["infer", str(config), "--quiet"]) == 2
+    assert f"error: map store {tmp_path / 'maps.zarr'} has no observed map" in capsys.readouterr().err
+    assert cli.main(["measure", str(config)]) == 0
+    assert "16 sims (the maps have no observed map), measured 0 chunks" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("inside", ["measure", "report"])
+def test_results_and_reports_inside_a_zarr_store_are_refused(tmp_path, capsys, inside):
+    maps = tmp_path / "maps.zarr"
+    assert cli.main(["run", str(run_config(tmp_path)), "--only", "simulate", "--quiet"]) == 0
+    before = sorted(p.name for p in maps.iterdir())
+    data = ({**SMALL, "measure": {**SMALL["measure"], "results": "maps.zarr/sub.zarr"}} if inside == "measure" else
+            {**SMALL, "report": {"out": str(maps / "report")}})
+    assert cli.main(["run", str(write_config(tmp_path, data, "nested.yaml")), "--quiet"]) == 2
+    what = {"measure": f"result store {maps / 'sub.zarr'}", "report": f"report folder {maps / 'report'}"}[inside]
+    assert f"{what} is inside the zarr store {maps}; choose a path outside it" in capsys.readouterr().err
+    assert sorted(p.name for p in maps.iterdir()) == before
+
+
+def test_a_noise_store_of_another_nside_is_refused_at_measure_time(tmp_path, capsys):
+    from ensemble import generators, pipeline
+    from ensemble.ensembles import Generated
+
+    noise = tmp_path / "noise8.zarr"
+    pipeline.simulate(Generated(generators.GaussianSI(generators.toy_spectrum(23), 8, root_seed=3), range(4)), noise)
+    config = write_config(tmp_path, {**SMALL, "measure": {**SMALL["measure"], "noise_store": str(noise)}})
+    assert cli.main(["run", str(config), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert f"noise store {noise}: Nside 8, but the maps ({tmp_path / 'maps.zarr'}) are Nside 32" in err, err
+    assert "noise" not in query.groups(tmp_path / "results.zarr")
+
+
+def test_maps_of_too_low_an_lmax_for_spectra_are_reported_without(tmp_path, capsys):
+    """At lmax 4 no spectrum band fits: the report is made without spectra, saying why."""
+    data = {**SMALL, "generator": {**SMALL["generator"], "lmax": 4},
+            "measure": {**SMALL["measure"], "thresholds": {"start": -1.0, "stop": 1.0, "num": 5}}}
+    config = write_config(tmp_path, data)
+    for written in ("written", "complete"):
+        assert cli.main(["run", str(config), "--quiet"]) == 0
+        out = capsys.readouterr().out
+        note = f"no EE spectra: map store {tmp_path / 'maps.zarr'} has lmax 4 at Nside 32"
+        assert f"spectra   {tmp_path / 'results.zarr'}/cut/spectra: {note}" in out, out
+        assert f"report.html: {written}" in out, out
+    report = tmp_path / "results-report" / "cut"
+    assert note in (report / "report.html").read_text() and not (report / "spectra.png").exists()
+    assert "spectra" not in json.loads((report / "summary.json").read_text())

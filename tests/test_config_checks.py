@@ -1,0 +1,150 @@
+"""`config check` refuses what the run would use wrongly or refuse later: an observed map that
+is one of the simulations, mask keys its kind ignores, a YAML key given twice, thresholds that
+are not finite or increasing (or uniform keys beside explicit ones) and a map chunk larger than
+the simulations; D weights by least squares are allowed."""
+
+import numpy as np
+import pytest
+import yaml
+
+from ensemble import cli, config, sphere, store
+
+RUN = {
+    "generator": {"kind": "gaussian-si", "nside": 16, "fwhm_arcmin": 60.0, "root_seed": 7},
+    "simulate": {"store": "maps.zarr", "sims": {"start": 0, "stop": 24}, "chunk_size": 8,
+                 "observed": {"kind": "planted", "root_seed": 1, "params": {"strength": 1.0}}},
+    "measure": {"results": "results.zarr", "thresholds": {"start": -1.5, "stop": 1.5, "num": 7},
+                "mask": {"kind": "galactic-cut", "latitude_deg": 20.0}, "directions_nside": 2},
+}
+
+
+def load(tmp_path, section=None, **values):
+    """``RUN`` with ``values`` replacing keys of ``section`` (or without one, sections), written and loaded."""
+    data = {**RUN, **values} if section is None else {**RUN, section: {**RUN[section], **values}}
+    path = tmp_path / "run.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return config.load_config(path)
+
+
+def load_text(tmp_path, text):
+    path = tmp_path / "run.yaml"
+    path.write_text(text)
+    return config.load_config(path)
+
+
+def observed_run(observed, measure=None):
+    return {**RUN, "simulate": {**RUN["simulate"], "observed": observed},
+            "measure": {**RUN["measure"], **(measure or {})}}
+
+
+@pytest.mark.parametrize("observed, measure, sim, where", [
+    ({}, None, 0, "sims 0-23"),
+    ({"kind": "planted", "params": {"strength": 1.0}}, None, 0, "sims 0-23"),
+    ({"root_seed": 7, "sim": 23}, None, 23, "sims 0-23"),
+    ({"sim": 30}, {"source": "stream", "sims": {"start": 0, "stop": 40}}, 30, "measure.sims 0-39"),
+    ({"sim": 30}, {"sims": {"start": 0, "stop": 40}}, 30, "measure.sims 0-39"),
+])
+def test_an_observed_map_drawn_from_the_ensemble_is_refused(tmp_path, observed, measure, sim, where):
+    with pytest.raises(ValueError, match=rf"\n  simulate\.observed: with root_seed 7 \(the generator's\) and sim {sim} "
+                                         rf"it is drawn from simulation {sim} of the ensemble \({where}\): give "
+                                         r"observed\.root_seed another seed, or an observed\.sim outside the "
+                                         r"ensemble$"):
+        load(tmp_path, **observed_run(observed, measure))
+
+
+@pytest.mark.parametrize("observed, measure", [
+    ({"root_seed": 8}, None),
+    ({"sim": 24}, None),
+    ({"sim": 30}, {"store": "other.zarr", "sims": {"start": 0, "stop": 40}}),  # another store's sims
+])
+def test_an_observed_map_outside_the_ensemble_is_accepted(tmp_path, observed, measure):
+    assert load(tmp_path, **observed_run(observed, measure)).simulate.observed is not None
+
+
+@pytest.mark.parametrize("mask, unused", [
+    ({"path": "x.npy"}, r"mask kind full-sky does not use path \(path: kind file or fits\)"),
+    ({"latitude_deg": 30}, r"mask kind full-sky does not use latitude_deg \(latitude_deg: kind galactic-cut\)"),
+    ({"kind": "galactic-cut", "path": "x.npy"},
+     r"mask kind galactic-cut does not use path \(path: kind file or fits\)"),
+    ({"kind": "file", "path": "x.npy", "threshold": 0.9, "column": 1},
+     r"mask kind file does not use column, threshold \(column: kind fits; threshold: kind fits\)"),
+])
+def test_a_mask_key_its_kind_does_not_use_is_refused(tmp_path, mask, unused):
+    with pytest.raises(ValueError, match=rf"\n  measure\.mask: Value error, {unused}$"):
+        load(tmp_path, "measure", mask=mask)
+
+
+@pytest.mark.parametrize("key, value, dumped", [
+    ("mask", {"kind": "fits", "path": "m.fits", "column": 1}, ["kind", "path", "column", "threshold", "weights"]),
+    ("mask", {"kind": "full-sky"}, ["kind", "weights"]),
+    ("thresholds", {"nu": [-1.0, 0.0, 1.0], "dnu": 0.5}, ["nu", "dnu"]),
+    ("thresholds", {"num": 5}, ["start", "stop", "num", "dnu"]),
+])
+def test_a_dump_holds_the_keys_in_use_and_loads_back(tmp_path, key, value, dumped):
+    """The resolved config (``dump_config``) is loaded again by later runs."""
+    cfg = load(tmp_path, "measure", **{key: value})
+    assert list(yaml.safe_load(config.dump_config(cfg))["measure"][key]) == dumped
+    assert load_text(tmp_path, config.dump_config(cfg)) == cfg
+
+
+@pytest.mark.parametrize("text, key, lines", [
+    ("measure:\n  results: r.zarr\n  mask: {kind: galactic-cut}\n  mask: {kind: full-sky}\n", "mask", "3 and 4"),
+    ("simulate:\n  store: m.zarr\n  sims: {start: 0, stop: 8}\n  chunk_size: 4\n  sims: {start: 0, stop: 4}\n",
+     "sims", "3 and 5"),
+    ("measure:\n  results: r.zarr\n  thresholds: {num: 5, num: 7}\n", "num", "3 and 3"),
+])
+def test_a_key_given_twice_is_refused(tmp_path, text, key, lines):
+    with pytest.raises(ValueError, match=rf"^config .*run\.yaml: not valid YAML at line \d+, column \d+: key '{key}' "
+                                         rf"given twice \(lines {lines}\)$"):
+        load_text(tmp_path, text)
+
+
+def test_merge_keys_may_override(tmp_path):
+    text = ("simulate:\n  store: m.zarr\n  sims: &sims {start: 0, stop: 24}\n  chunk_size: 8\n"
+            "measure:\n  results: r.zarr\n  sims: {<<: *sims, stop: 16}\n")
+    assert load_text(tmp_path, text).measure.sims.ids() == range(16)
+
+
+@pytest.mark.parametrize("thresholds, error", [
+    ({"nu": [1.0, 0.0, -1.0], "dnu": 0.5}, r"measure\.thresholds: Value error, nu must be strictly increasing, "
+                                           r"got \[1\.0, 0\.0, -1\.0\]"),
+    ({"nu": [0.0, 0.0], "dnu": 0.5}, r"measure\.thresholds: Value error, nu must be strictly increasing"),
+    ({"start": float("-inf"), "stop": 2.0, "num": 5}, r"measure\.thresholds\.start: Input should be a finite number"),
+    ({"nu": [0.0, float("nan")], "dnu": 0.5}, r"measure\.thresholds\.nu\.1: Input should be a finite number"),
+    ({"num": 5, "dnu": float("inf")}, r"measure\.thresholds\.dnu: Input should be a finite number"),
+    ({"nu": [], "dnu": 0.5}, r"measure\.thresholds\.nu: List should have at least 1 item"),
+    ({"nu": [0, 1], "dnu": 0.5, "num": 9, "start": 5, "stop": 1},
+     r"measure\.thresholds: Value error, start, stop, num: not used with explicit nu \(give nu and dnu, or start, "
+     r"stop and num\)"),
+])
+def test_thresholds_the_run_would_refuse_are_refused(tmp_path, thresholds, error):
+    with pytest.raises(ValueError, match=rf"\n  {error}"):
+        load(tmp_path, "measure", thresholds=thresholds)
+
+
+def test_a_chunk_larger_than_the_simulations_is_refused(tmp_path):
+    """A chunk_size given larger than the sims is refused; the default (16) is not, so that a
+    store of a few sims can grow later with the same chunks."""
+    error = r"chunk_size 2048 exceeds the number of sims, 24 \(sims 0-23\): give chunk_size at most 24"
+    with pytest.raises(ValueError, match=rf"\n  simulate: Value error, {error}$"):
+        load(tmp_path, simulate={**RUN["simulate"], "chunk_size": 2048})
+    assert load(tmp_path, "simulate", chunk_size=24).simulate.chunk_size == 24
+    few = {k: v for k, v in RUN["simulate"].items() if k != "chunk_size"}
+    assert load(tmp_path, simulate={**few, "sims": {"start": 4, "stop": 12}}).simulate.chunk_size == 16
+
+
+def test_least_squares_weights_measure_a_cap_without_positive_weights(tmp_path, monkeypatch, capsys):
+    """A polar cap (b > 36°) has no positive D weights: the default refuses it, least squares measure it."""
+    monkeypatch.chdir(tmp_path)
+    vectors = sphere.pixel_vectors(16)
+    np.save(tmp_path / "cap.npy", vectors[:, 2] > np.sin(np.radians(36.0)))
+    for weights, status in (("exponential", 2), ("least-squares", 0)):
+        cap = {"kind": "file", "path": "cap.npy", "weights": weights}
+        path = tmp_path / f"{weights}.yaml"
+        path.write_text(yaml.safe_dump({**RUN, "measure": {**RUN["measure"], "source": "stream", "mask": cap,
+                                                           "sims": {"start": 0, "stop": 4}, "group": weights}}))
+        assert config.load_config(path).measure.mask.weights == weights
+        assert cli.main(["measure", str(path), "--quiet"]) == status
+    assert "use method='least-squares' (config: measure.mask.weights: least-squares)" in capsys.readouterr().err
+    sims = store.open_dataset(tmp_path / "results.zarr", "least-squares/sims")
+    assert sims.attrs["d_weights"] == "least-squares" and np.isfinite(sims.D.values).all()
