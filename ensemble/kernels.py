@@ -21,8 +21,6 @@ import math
 
 import numba
 import numpy as np
-from numba.core import types
-from numba.extending import overload
 
 TENSOR_COMPONENTS = ("a", "b", "c")
 
@@ -172,42 +170,41 @@ def _add_d(ld, patch, d, m):
 
 
 @_jit
-def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, domega, tensor, counts, dtensor,
+def fused_map_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, tensor, counts, dtensor, moments,
                       above=None, second=None, curvature=None, local=None):
-    """Accumulate the CMT and D tensors of one map (outputs are overwritten) and, when asked,
-    the scalar Minkowski sums, over the whole footprint or, with ``local``, per patch.
+    """Accumulate the CMT and D tensors of each map of a batch (outputs are overwritten) and,
+    when asked, the scalar Minkowski sums, over the whole footprint or, with ``local``, per patch.
 
-    u, u_theta, u_phi: (npix,) field, ∂u/∂θ, (1/sinθ)∂u/∂φ (RING); runs: (nrun, 2) [first,
+    maps: (nsim, nf, npix) [u, ∂u/∂θ, (1/sinθ)∂u/∂φ, …] (RING); runs: (nrun, 2) [first,
     stop) pixel ranges of the unmasked pixels, each within one ring, in increasing order;
     ring: (nrun, 2) cos θ, sin θ of each run's ring; azimuth: (2, n) cos φ, sin φ of the
     unmasked pixels; weights: (n,) their D weights; nu: (nnu,) increasing bin centres; dnu:
-    bin width; domega: pixel solid angle (sr). Outputs: tensor (nnu, 3), counts (nnu,) pixels
-    per bin, dtensor (6,); above (nnu,) int64 or None: the unmasked pixels with rescaled value
-    x ≥ ν_i; second (3, npix) [u_;θθ, u_;φφ, u_;θφ] or None, with curvature (nnu,) or None:
-    ``ΔΩ/Δν Σ_bin κ|∇x|``, κ|∇x| = (2 x_;θ x_;φ x_;θφ − x_;θ² x_;φφ − x_;φ² x_;θθ)/|∇x|².
-    local: None or disjoint patches ``(patch (n,), rotation (2, n), ltensor (npatch, nnu, 3),
-    lqu (npatch, nnu, 2), lcounts (npatch, nnu), ldtensor (npatch, 6), labove (npatch, nnu),
-    lcurvature (npatch, nnu))``: the patch of every unmasked pixel (each pixel in one), the
-    (cos 2β, sin 2β) of its transport to the patch centre (:mod:`ensemble.patches`), and the
-    outputs above per patch, with lqu the traceless part (a − b, −2c) of W1 rotated by −2β
-    (in the transported frame); labove and lcurvature only with above and curvature. The
-    global outputs are then the sums over the patches.
-    Each optional output is compiled in only when given (numba prunes the branches on None).
-    Returns the (mean, std) used to rescale the field and the count of NaN, infinite or UNSEEN
-    values among the maps at the unmasked pixels; if that count is not 0 or the std is 0,
-    the outputs are meaningless and must be discarded.
+    bin width; domega: pixel solid angle (sr). Outputs, per map: tensor (nsim, nnu, 3), counts
+    (nsim, nnu) pixels per bin, dtensor (nsim, 6), moments (nsim, 3): the (mean, std) used to
+    rescale the field and the count of NaN, infinite or UNSEEN values among the maps at the
+    unmasked pixels (if that count is not 0 or the std is 0, the map's outputs are meaningless
+    and must be discarded); above (nsim, nnu) int64 or None: the unmasked pixels with rescaled
+    value x ≥ ν_i; second: None or the maps themselves, with fields 3-5 [u_;θθ, u_;φφ, u_;θφ],
+    and curvature (nsim, nnu) or None: ``ΔΩ/Δν Σ_bin κ|∇x|``, κ|∇x| = (2 x_;θ x_;φ x_;θφ −
+    x_;θ² x_;φφ − x_;φ² x_;θθ)/|∇x|². local: None or disjoint patches ``(patch (n,), rotation
+    (2, n), ltensor (nsim, npatch, nnu, 3), lqu (nsim, npatch, nnu, 2), lcounts (nsim, npatch,
+    nnu), ldtensor (nsim, npatch, 6), labove (nsim, npatch, nnu), lcurvature (nsim, npatch,
+    nnu))``: the patch of every unmasked pixel (each pixel in one), the (cos 2β, sin 2β) of its
+    transport to the patch centre (:mod:`ensemble.patches`), and the outputs above per patch,
+    with lqu the traceless part (a − b, −2c) of W1 rotated by −2β (in the transported frame);
+    labove and lcurvature only with above and curvature. The global outputs are then the sums
+    over the patches. Each optional output is compiled in only when given (numba prunes the
+    branches on None); the loop over the maps is compiled in, so that a batch is one call.
 
     The bin of a pixel is guessed from its rescaled value x, then checked against ν exactly as
     the bin reads (``-Δν/2 <= x - ν_i < Δν/2``); a pixel whose guess is wrong or that may lie
     in more than one bin (rounding at an edge, uneven or overlapping bins) walks the thresholds.
     The count of thresholds ν_i ≤ x starts from the same guess and walks.
     """
-    mean, std = masked_moments(u, runs)
     half = 0.5 * dnu
     nnu = nu.size
     inv_step = (nnu - 1) / (nu[-1] - nu[0]) if nnu > 1 else 0.0
     start = nu[0] + half
-    inv_std = 1.0 / std
     padded = np.empty(nnu + 3)  # padded[i + 1] = nu[i], -inf before the first, +inf after the last
     padded[0] = -np.inf
     for i in range(nnu):  # (element loops: an array assignment would compile numba's shape errors)
@@ -219,7 +216,7 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
     guess = np.empty(BLOCK, np.uint64)  # unsigned indices: no negative-index wraparound code
     d = np.zeros((6, BLOCK))  # D terms: partial sums per block position, or (local) the block's own terms
     dxx, dyy, dzz, dxy, dxz, dyz = d[0], d[1], d[2], d[3], d[4], d[5]
-    npatch = 1 if local is None else local[2].shape[0]
+    npatch = 1 if local is None else local[2].shape[1]
     # per patch (one without local) and bin: the three W1 sums, the pixel count, the transported
     # traceless part (local) and Σ κ|∇u|, in rows of one 64-byte line; the last row of each patch
     # takes pixels in no bin. below[p, k]: pixels with exactly k thresholds ≤ x
@@ -232,173 +229,142 @@ def fused_map_tensors(u, u_theta, u_phi, runs, ring, azimuth, weights, nu, dnu, 
         patch_of, rotation = local[0], local[1]
         ld = np.zeros((npatch, 6))
     cos_phi, sin_phi = azimuth[0], azimuth[1]
-    nbad = 0
-    k = 0  # index of the block's first pixel among the unmasked ones
-    for r in range(runs.shape[0]):
-        ct, st = ring[r, 0], ring[r, 1]
-        stop = runs[r, 1]
-        for first in range(runs[r, 0], stop, BLOCK):
-            m = min(BLOCK, stop - first)
-            ub, thb, phb = u[first:first + m], u_theta[first:first + m], u_phi[first:first + m]
-            cb, sb, wb = cos_phi[k:k + m], sin_phi[k:k + m], weights[k:k + m]
-            if local is not None:
-                pb, c2b, s2b = patch_of[k:k + m], rotation[0, k:k + m], rotation[1, k:k + m]
-            k += m
-            if second is not None:
-                s11, s22, s12 = second[0, first:first + m], second[1, first:first + m], second[2, first:first + m]
-            for j in range(m):
-                x = np.float64(ub[j])
-                gt = np.float64(thb[j])
-                gp = np.float64(phb[j])
-                nbad += not (abs(x) < BAD_LIMIT and abs(gt) < BAD_LIMIT and abs(gp) < BAD_LIMIT)
-                # D tensor: g = gt e_θ + gp e_φ, e_θ = (cosθ cosφ, cosθ sinφ, −sinθ), e_φ = (−sinφ, cosφ, 0)
-                c, s, w = cb[j], sb[j], wb[j]
-                gx = gt * ct * c - gp * s
-                gy = gt * ct * s + gp * c
-                gz = -gt * st
-                wx, wy = w * gx, w * gy
-                if local is None:
-                    dxx[j] += wx * gx
-                    dyy[j] += wy * gy
-                    dzz[j] += w * gz * gz
-                    dxy[j] += wx * gy
-                    dxz[j] += wx * gz
-                    dyz[j] += wy * gz
-                else:  # this pixel's terms, added per patch below
-                    dxx[j] = wx * gx
-                    dyy[j] = wy * gy
-                    dzz[j] = w * gz * gz
-                    dxy[j] = wx * gy
-                    dxz[j] = wx * gz
-                    dyz[j] = wy * gz
-                # W1 terms, |∇u|^-1 (gp², gt², gt gp), and the bin coordinate
-                g2 = gt * gt + gp * gp
-                inv = 1.0 / math.sqrt(g2)
-                ta[j] = inv * gp * gp
-                tb[j] = inv * gt * gt
-                tc[j] = inv * gt * gp
-                x = (x - mean) * inv_std
-                if above is not None:
-                    values[j] = x
-                if second is not None:
-                    h11 = np.float64(s11[j])
-                    h22 = np.float64(s22[j])
-                    h12 = np.float64(s12[j])
-                    nbad += not (abs(h11) < BAD_LIMIT and abs(h22) < BAD_LIMIT and abs(h12) < BAD_LIMIT)
-                    tk[j] = (2.0 * gt * gp * h12 - gt * gt * h22 - gp * gp * h11) * (inv * inv)
-                x = x if (g2 > 0.0 and abs(x) < FAR) else FAR
-                xs[j] = x
-                guess[j] = min(max(int(math.floor(min(max((x - start) * inv_step, -1.0), float(nnu)))) + 1, 0), nnu)
-            for j in range(m):
-                x, i = xs[j], guess[j]
+    for sim in range(maps.shape[0]):
+        u, u_theta, u_phi = maps[sim, 0], maps[sim, 1], maps[sim, 2]
+        mean, std = masked_moments(u, runs)
+        inv_std = 1.0 / std
+        d.fill(0.0)
+        sums.fill(0.0)
+        below.fill(0)
+        if local is not None:
+            ld.fill(0.0)
+        nbad = 0
+        k = 0  # index of the block's first pixel among the unmasked ones
+        for r in range(runs.shape[0]):
+            ct, st = ring[r, 0], ring[r, 1]
+            stop = runs[r, 1]
+            for first in range(runs[r, 0], stop, BLOCK):
+                m = min(BLOCK, stop - first)
+                ub, thb, phb = u[first:first + m], u_theta[first:first + m], u_phi[first:first + m]
+                cb, sb, wb = cos_phi[k:k + m], sin_phi[k:k + m], weights[k:k + m]
                 if local is not None:
-                    p = np.uint64(pb[j])
-                    re, im = ta[j] - tb[j], -2.0 * tc[j]  # e^{-2iβ} ((a − b) − 2ic)
-                    q, uq = re * c2b[j] + im * s2b[j], im * c2b[j] - re * s2b[j]
-                if x - padded[i] >= half and x - padded[i + one] < half and x - padded[i + two] < -half:
-                    # the guess is right and x lies in bin i or in none (the spare last row)
-                    row = i if x - padded[i + one] >= -half else spare
-                    _add_pixel(sums, p, row, ta[j], tb[j], tc[j], tk[j] if curved else 0.0, q, uq, transported, curved)
+                    pb, c2b, s2b = patch_of[k:k + m], rotation[0, k:k + m], rotation[1, k:k + m]
+                k += m
+                if second is not None:
+                    s11, s22 = second[sim, 3, first:first + m], second[sim, 4, first:first + m]
+                    s12 = second[sim, 5, first:first + m]
+                for j in range(m):
+                    x = np.float64(ub[j])
+                    gt = np.float64(thb[j])
+                    gp = np.float64(phb[j])
+                    nbad += not (abs(x) < BAD_LIMIT and abs(gt) < BAD_LIMIT and abs(gp) < BAD_LIMIT)
+                    # D tensor: g = gt e_θ + gp e_φ, e_θ = (cosθ cosφ, cosθ sinφ, −sinθ),
+                    # e_φ = (−sinφ, cosφ, 0)
+                    c, s, w = cb[j], sb[j], wb[j]
+                    gx = gt * ct * c - gp * s
+                    gy = gt * ct * s + gp * c
+                    gz = -gt * st
+                    wx, wy = w * gx, w * gy
+                    if local is None:
+                        dxx[j] += wx * gx
+                        dyy[j] += wy * gy
+                        dzz[j] += w * gz * gz
+                        dxy[j] += wx * gy
+                        dxz[j] += wx * gz
+                        dyz[j] += wy * gz
+                    else:  # this pixel's terms, added per patch below
+                        dxx[j] = wx * gx
+                        dyy[j] = wy * gy
+                        dzz[j] = w * gz * gz
+                        dxy[j] = wx * gy
+                        dxz[j] = wx * gz
+                        dyz[j] = wy * gz
+                    # W1 terms, |∇u|^-1 (gp², gt², gt gp), and the bin coordinate
+                    g2 = gt * gt + gp * gp
+                    inv = 1.0 / math.sqrt(g2)
+                    ta[j] = inv * gp * gp
+                    tb[j] = inv * gt * gt
+                    tc[j] = inv * gt * gp
+                    x = (x - mean) * inv_std
                     if above is not None:
-                        # ν_(i-1) < x < ν_(i+1): i or i + 1 thresholds are ≤ x
-                        if values[j] == x:
-                            below[p, i + np.uint64(x >= padded[i + one])] += 1
-                        else:
-                            below[p, _thresholds_below(values[j], nu, np.int64(i))] += 1
-                    continue
-                if above is not None:
-                    below[p, _thresholds_below(values[j], nu, np.int64(i))] += 1
-                b = _first_bin(x, nu, half, np.int64(i))
-                while b < nnu and x - nu[b] >= -half:
-                    _add_pixel(sums, p, b, ta[j], tb[j], tc[j], tk[j] if curved else 0.0, q, uq, transported, curved)
-                    b += 1
-            if local is not None:  # D per patch: consecutive pixels mostly share one
-                _add_d(ld, pb, d, m)
-    norm = domega / (16.0 * np.pi * dnu) * inv_std
-    knorm = domega / dnu * inv_std
-    if local is not None:  # per patch; the global sums are the patches' sums
-        ltensor, lqu, lcounts, ldtensor, labove, lcurvature = local[2], local[3], local[4], local[5], local[6], local[7]
-        for p in range(npatch):
-            for i in range(nnu):
-                for c in range(3):
-                    ltensor[p, i, c] = norm * sums[p, i, c]
-                lqu[p, i, 0] = norm * sums[p, i, 4]
-                lqu[p, i, 1] = norm * sums[p, i, 5]
-                lcounts[p, i] = int(sums[p, i, 3])
-            for c in range(6):
-                ldtensor[p, c] = ld[p, c] * inv_std * inv_std
-            if above is not None:
-                _above(below[p], labove[p])
-            if curvature is not None:
+                        values[j] = x
+                    if second is not None:
+                        h11 = np.float64(s11[j])
+                        h22 = np.float64(s22[j])
+                        h12 = np.float64(s12[j])
+                        nbad += not (abs(h11) < BAD_LIMIT and abs(h22) < BAD_LIMIT and abs(h12) < BAD_LIMIT)
+                        tk[j] = (2.0 * gt * gp * h12 - gt * gt * h22 - gp * gp * h11) * (inv * inv)
+                    x = x if (g2 > 0.0 and abs(x) < FAR) else FAR
+                    xs[j] = x
+                    guess[j] = min(max(int(math.floor(min(max((x - start) * inv_step, -1.0), float(nnu)))) + 1, 0), nnu)
+                for j in range(m):
+                    x, i = xs[j], guess[j]
+                    if local is not None:
+                        p = np.uint64(pb[j])
+                        re, im = ta[j] - tb[j], -2.0 * tc[j]  # e^{-2iβ} ((a − b) − 2ic)
+                        q, uq = re * c2b[j] + im * s2b[j], im * c2b[j] - re * s2b[j]
+                    if x - padded[i] >= half and x - padded[i + one] < half and x - padded[i + two] < -half:
+                        # the guess is right and x lies in bin i or in none (the spare last row)
+                        row = i if x - padded[i + one] >= -half else spare
+                        _add_pixel(sums, p, row, ta[j], tb[j], tc[j], tk[j] if curved else 0.0, q, uq, transported,
+                                   curved)
+                        if above is not None:
+                            # ν_(i-1) < x < ν_(i+1): i or i + 1 thresholds are ≤ x
+                            if values[j] == x:
+                                below[p, i + np.uint64(x >= padded[i + one])] += 1
+                            else:
+                                below[p, _thresholds_below(values[j], nu, np.int64(i))] += 1
+                        continue
+                    if above is not None:
+                        below[p, _thresholds_below(values[j], nu, np.int64(i))] += 1
+                    b = _first_bin(x, nu, half, np.int64(i))
+                    while b < nnu and x - nu[b] >= -half:
+                        _add_pixel(sums, p, b, ta[j], tb[j], tc[j], tk[j] if curved else 0.0, q, uq, transported,
+                                   curved)
+                        b += 1
+                if local is not None:  # D per patch: consecutive pixels mostly share one
+                    _add_d(ld, pb, d, m)
+        norm = domega / (16.0 * np.pi * dnu) * inv_std
+        knorm = domega / dnu * inv_std
+        if local is not None:  # per patch; the global sums are the patches' sums
+            ltensor, lqu, lcounts = local[2][sim], local[3][sim], local[4][sim]
+            ldtensor, labove, lcurvature = local[5][sim], local[6][sim], local[7][sim]
+            for t in range(npatch):
                 for i in range(nnu):
-                    lcurvature[p, i] = knorm * sums[p, i, 6]
-        for p in range(1, npatch):
-            for i in range(nnu + 1):
-                for c in (0, 1, 2, 3, 6):
-                    sums[0, i, c] += sums[p, i, c]
-                below[0, i] += below[p, i]
-    for i in range(nnu):
-        for c in range(3):
-            tensor[i, c] = norm * sums[0, i, c]
-        counts[i] = int(sums[0, i, 3])
-    for c in range(6):
-        total = _total(d[c]) if local is None else _column_total(ld, c)
-        dtensor[c] = total * inv_std * inv_std
-    if above is not None:
-        _above(below[0], above)
-    if curvature is not None:
+                    for c in range(3):
+                        ltensor[t, i, c] = norm * sums[t, i, c]
+                    lqu[t, i, 0] = norm * sums[t, i, 4]
+                    lqu[t, i, 1] = norm * sums[t, i, 5]
+                    lcounts[t, i] = int(sums[t, i, 3])
+                for c in range(6):
+                    ldtensor[t, c] = ld[t, c] * inv_std * inv_std
+                if above is not None:
+                    _above(below[t], labove[t])
+                if curvature is not None:
+                    for i in range(nnu):
+                        lcurvature[t, i] = knorm * sums[t, i, 6]
+            for t in range(1, npatch):
+                for i in range(nnu + 1):
+                    for c in (0, 1, 2, 3, 6):
+                        sums[0, i, c] += sums[t, i, c]
+                    below[0, i] += below[t, i]
         for i in range(nnu):
-            curvature[i] = knorm * sums[0, i, 6]
-    return mean, std, nbad
+            for c in range(3):
+                tensor[sim, i, c] = norm * sums[0, i, c]
+            counts[sim, i] = int(sums[0, i, 3])
+        for c in range(6):
+            total = _total(d[c]) if local is None else _column_total(ld, c)
+            dtensor[sim, c] = total * inv_std * inv_std
+        if above is not None:
+            _above(below[0], above[sim])
+        if curvature is not None:
+            for i in range(nnu):
+                curvature[sim, i] = knorm * sums[0, i, 6]
+        moments[sim, 0] = mean
+        moments[sim, 1] = std
+        moments[sim, 2] = nbad
 
 
-def _row(values, s):
-    """values[s], or None for None (compiled code only)."""
-
-
-def _second(maps, s):
-    """The second derivatives maps[s, 3:6], or None for None (compiled code only)."""
-
-
-def _local(local, s):
-    """The ``local`` argument of :func:`fused_map_tensors` for map s of a batch, or None (compiled
-    code only)."""
-
-
-@overload(_row)
-def _row_typed(values, s):
-    if isinstance(values, types.NoneType):
-        return lambda values, s: None
-    return lambda values, s: values[s]
-
-
-@overload(_second)
-def _second_typed(maps, s):
-    if isinstance(maps, types.NoneType):
-        return lambda maps, s: None
-    return lambda maps, s: maps[s, 3:6]
-
-
-@overload(_local)
-def _local_typed(local, s):
-    if isinstance(local, types.NoneType):
-        return lambda local, s: None
-    return lambda local, s: (local[0], local[1], local[2][s], local[3][s], local[4][s], local[5][s], local[6][s],
-                             local[7][s])
-
-
-@_jit
-def _map_batch(maps, runs, ring, azimuth, weights, nu, dnu, domega, tensor, counts, dtensor, moments, above,
-               second, curvature, local):
-    """:func:`fused_map_tensors` over the maps of a batch, in one compiled loop: every output and
-    the local outputs carry a leading sim axis; second is None or the maps themselves."""
-    for s in range(maps.shape[0]):
-        mean, std, nbad = fused_map_tensors(maps[s, 0], maps[s, 1], maps[s, 2], runs, ring, azimuth, weights, nu,
-                                            dnu, domega, tensor[s], counts[s], dtensor[s], _row(above, s),
-                                            _second(second, s), _row(curvature, s), _local(local, s))
-        moments[s, 0] = mean
-        moments[s, 1] = std
-        moments[s, 2] = nbad
 
 
 def fused_batch_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, functionals=0, patches=None):
@@ -423,7 +389,7 @@ def fused_batch_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, fun
                maps if functionals >= 2 else None, curvature if functionals >= 2 else None)
     args = (maps, runs, ring, azimuth, weights, nu, dnu, domega)
     if patches is None:
-        _map_batch(*args, *targets, None)
+        fused_map_tensors(*args, *targets, None)
         return *outputs, None
     shapes = ((nnu, 3, np.float64), (nnu, 2, np.float64), (nnu, np.int64), (6, np.float64), (nnu, np.int64),
               (nnu, np.float64))
@@ -432,7 +398,7 @@ def fused_batch_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, fun
         part = tuple(np.zeros((nsim, members.size + 1, *o.shape[2:]), o.dtype) for o in local)  # + the pixels of none
         if g > 0:  # the global sums of the first group stand
             targets = tuple(o if o is None or o is maps else np.empty_like(o) for o in targets)
-        _map_batch(*args, *targets, (patch_of, rotation, *part))
+        fused_map_tensors(*args, *targets, (patch_of, rotation, *part))
         for o, p in zip(local, part):
             o[:, members] = p[:, :members.size]
     return *outputs, local
