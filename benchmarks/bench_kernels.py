@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -54,6 +55,7 @@ def baseline_kernels(commit: str = BASELINE):
         path.write_text(source)
     spec = importlib.util.spec_from_file_location(path.stem, path)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # (numba's cache finds its functions' module by name)
     spec.loader.exec_module(module)
     return module
 
