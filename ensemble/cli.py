@@ -116,7 +116,7 @@ def _simulate(args) -> int:
 
 
 def _measure(args) -> int:
-    from . import pipeline, runs
+    from . import pipeline, query, runs
 
     cfg = _config(args)
     m = _section(cfg, "measure", args.config)
@@ -126,7 +126,7 @@ def _measure(args) -> int:
         written = pipeline.measure(ensemble, m.results, spec, group=m.group, chunk_size=args.chunk_size or m.chunk_size,
                                    executor=executor, config=runs.recorded(cfg, "generator", "measure"))
     if not args.quiet:
-        none = "" if ensemble.observed() is not None else " (the maps have no observed map)"
+        none = "" if "observed" in query.groups(m.results)[m.group] else " (the maps have no observed map)"
         print(f"result store {m.results} group {m.group!r}: {ensemble.sims.size} sims{none}, measured "
               f"{len(written)} chunks")
     return 0

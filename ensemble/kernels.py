@@ -365,8 +365,6 @@ def fused_map_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, tenso
         moments[sim, 2] = nbad
 
 
-
-
 def fused_batch_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, functionals=0, patches=None):
     """:func:`fused_map_tensors` over a batch ``maps (nsim, nf, npix)`` = [u, u_;θ, u_;φ, …] per
     map (C-contiguous, so that every map is read as contiguous rows). functionals: 0, the

@@ -298,7 +298,7 @@ def report(results, group: str | None, out, *, maps=None, footprint=None, spectr
             infer(results, name, **options, config=config)
     spec = None if maps is None else spectra(results, group, maps, footprint, nsims=spectra_sims,
                                              apodization_deg=apodization_deg, noise=noise)
-    skipped = reports.spectra_skipped(maps) if maps is not None else None
+    skipped = reports.spectra_skipped(maps) if maps is not None and spec is None else None
     return reports.write_report(results, group, out, spectra=spec, footprint=footprint, alpha_nu=alpha_nu,
                                 noise_group=noise_group, config_text=config_text, notes=[skipped] if skipped else [],
                                 stores={label: path for label, path in (("maps", maps), ("noise maps", noise)) if path})

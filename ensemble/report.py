@@ -90,6 +90,7 @@ def tables(result: xr.Dataset) -> str:
 
 
 def _band_width(nside: int) -> int:
+    """The width (in l) of the D_l bands of :func:`_bands` at ``nside``."""
     return max(4, nside // 8)
 
 
@@ -116,6 +117,7 @@ def spectra_skipped(maps_path) -> str | None:
 
 
 def _too_low(maps_path, nside: int, lmax: int) -> str | None:
+    """:func:`spectra_skipped` for maps at ``nside`` and ``lmax``."""
     least = 1 + _band_width(nside)
     if lmax >= least and 2 * nside >= least:
         return None
