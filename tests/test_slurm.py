@@ -59,12 +59,14 @@ def cluster(tmp_path_factory):
         os.environ["SLURM_CONF"] = before
 
 
-def start(folder, command: str, data: dict, *extra: str) -> subprocess.Popen:
-    """``ensemble command`` on the config ``data``, run in ``folder`` (relative stores land there)."""
+def start(folder, command: str, data: dict, *extra: str, env: dict | None = None) -> subprocess.Popen:
+    """``ensemble command`` on the config ``data``, run in ``folder`` (relative stores land there),
+    with ``env`` added to the environment."""
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "run.yaml").write_text(yaml.safe_dump(data))
     return subprocess.Popen([sys.executable, "-m", "ensemble.cli", command, "run.yaml", *extra], cwd=folder,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env={**os.environ, **(env or {})})
 
 
 def finish(proc: subprocess.Popen, code: int = 0) -> str:
@@ -142,10 +144,14 @@ def test_measure_and_ingest_on_slurm_equal_threads_on_loopback(tmp_path, cluster
 def test_a_job_cancelled_mid_run(tmp_path, cluster, threads, adapt):
     """scancel of one of the two jobs once 32 sims are measured: the run completes on the other
     job (an adaptive cluster, which starts with one job, has grown to two by then), or a rerun
-    completes the store; either way the results equal threads'."""
+    completes the store; either way the results equal threads'. The adaptive target of 10 ms of
+    work per worker keeps two jobs wanted until the last chunks, however fast the kernels are (at
+    the default 5 s, 64 chunks of 50 ms want one job once their durations are known)."""
     compute = jobqueue(tmp_path, adapt=True) if adapt else jobqueue(tmp_path)
     run = {**RUN, "measure": {**RUN["measure"], "chunk_size": 4}, "compute": compute}
-    proc, flags = start(tmp_path, "measure", run), tmp_path / "results.zarr" / "default" / "sims" / "complete"
+    env = {"DASK_DISTRIBUTED__ADAPTIVE__TARGET_DURATION": "10ms"} if adapt else {}
+    proc = start(tmp_path, "measure", run, env=env)
+    flags = tmp_path / "results.zarr" / "default" / "sims" / "complete"
     deadline = time.time() + 90
     while time.time() < deadline and proc.poll() is None:
         if len(cluster.jobs()) == 2 and (flags / "zarr.json").exists() and zarr.open_array(flags, mode="r")[:].sum() >= 32:
