@@ -29,6 +29,15 @@ def _section(cfg, name: str, path):
     return section
 
 
+def _chunked(section, args):
+    """``section`` (simulate or measure) with the ``--chunk-size`` given, checked as the config is."""
+    from .config import overridden
+
+    if not args.chunk_size:
+        return section
+    return overridden(section, f"--chunk-size {args.chunk_size}", chunk_size=args.chunk_size)
+
+
 def _executor(cfg, args):
     from .compute import scheduler
 
@@ -105,10 +114,10 @@ def _simulate(args) -> int:
     from . import pipeline, runs
 
     cfg = _config(args)
-    sim = _section(cfg, "simulate", args.config)
+    sim = _chunked(_section(cfg, "simulate", args.config), args)
     ensemble = runs.generated(cfg, sim.sims.ids())
     with _executor(cfg, args) as executor:
-        written = pipeline.simulate(ensemble, sim.store, chunk_size=args.chunk_size or sim.chunk_size,
+        written = pipeline.simulate(ensemble, sim.store, chunk_size=sim.chunk_size,
                                     executor=executor, config=runs.recorded(cfg, "generator", "simulate"))
     if not args.quiet:
         print(f"map store {sim.store}: sims {sim.sims.start}..{sim.sims.stop - 1}, wrote {len(written)} chunks")
@@ -119,11 +128,11 @@ def _measure(args) -> int:
     from . import pipeline, query, runs
 
     cfg = _config(args)
-    m = _section(cfg, "measure", args.config)
+    m = _chunked(_section(cfg, "measure", args.config), args)
     ensemble = runs.measured_ensemble(cfg)
     spec = runs.spec(m, ensemble.nside)
     with _executor(cfg, args) as executor:
-        written = pipeline.measure(ensemble, m.results, spec, group=m.group, chunk_size=args.chunk_size or m.chunk_size,
+        written = pipeline.measure(ensemble, m.results, spec, group=m.group, chunk_size=m.chunk_size,
                                    executor=executor, config=runs.recorded(cfg, "generator", "measure"))
     if not args.quiet:
         none = "" if "observed" in query.groups(m.results)[m.group] else " (the maps have no observed map)"
@@ -161,15 +170,17 @@ def _results_target(args):
 
 
 def _infer_options(args, cfg) -> dict:
-    from .config import InferConfig
+    from .config import InferConfig, overridden
     from .runs import measured_ids
 
     if args.nu_range and not args.nu_range[0] <= args.nu_range[1]:
         raise ValueError(f"--nu-range {args.nu_range[0]:g} {args.nu_range[1]:g}: expected LOW <= HIGH")
-    base = (cfg.infer if cfg else InferConfig()).model_dump()
     given = {"estimator": args.estimator, "limits": args.limits,
              "nu_range": tuple(args.nu_range) if args.nu_range else None}
-    options = InferConfig(**{**base, **{k: v for k, v in given.items() if v is not None}}).model_dump()
+    given = {k: v for k, v in given.items() if v is not None}
+    where = " ".join(f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, tuple) else v}"
+                     for k, v in given.items())
+    options = overridden(cfg.infer if cfg else InferConfig(), where, **given).model_dump()
     return {**options, "sims": measured_ids(cfg) if cfg else None}
 
 

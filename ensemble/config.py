@@ -18,7 +18,7 @@ import os
 import re
 from importlib.metadata import entry_points
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Literal
 
 import yaml
 from pydantic import (BaseModel, ConfigDict, Field, ValidationError, field_validator, model_serializer,
@@ -28,7 +28,9 @@ from .conventions import GROUP_NAME, check_group_name
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    """A config section: unknown keys, and infinite or NaN numbers, are refused."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class GeneratorConfig(_Model):
@@ -125,8 +127,6 @@ class SimulateConfig(_Model):
         return self
 
 
-_Finite = Annotated[float, Field(allow_inf_nan=False)]
-
 _UNIFORM = ("start", "stop", "num")
 """The keys of uniform thresholds, not used with explicit ``nu``."""
 
@@ -135,11 +135,11 @@ class ThresholdsConfig(_Model):
     """Either explicit centres ``nu`` (strictly increasing, with ``dnu``) or ``num`` uniform
     centres in [start, stop] (bin width: their spacing unless ``dnu``)."""
 
-    nu: list[_Finite] | None = Field(None, min_length=1)
-    start: _Finite = -2.0
-    stop: _Finite = 2.0
+    nu: list[float] | None = Field(None, min_length=1)
+    start: float = -2.0
+    stop: float = 2.0
     num: int = Field(33, ge=1)
-    dnu: _Finite | None = Field(None, gt=0.0)
+    dnu: float | None = Field(None, gt=0.0)
 
     @model_validator(mode="after")
     def _check(self):
@@ -332,7 +332,7 @@ class SourceConfig(BaseModel):
     argument of its class (``data_dir``, ``sims_dir``, ``fwhm_arcmin``, …), checked when it is
     built."""
 
-    model_config = ConfigDict(extra="allow", frozen=True)
+    model_config = ConfigDict(extra="allow", frozen=True, allow_inf_nan=False)
 
     name: str
 
@@ -488,15 +488,25 @@ def parse_config(data, where: str, base: str | Path | None = None) -> RunConfig:
     the path of every key that is wrong. base: the folder of relative paths."""
     if not isinstance(data, dict):
         raise ValueError(f"config {where}: expected a mapping of sections, got {type(data).__name__}")
+    cfg = _validated(RunConfig, _expand(data, ""), f"config {where}")
+    return cfg if base is None else _rebased(cfg, Path(base))
+
+
+def overridden(section: BaseModel, where: str, **values) -> BaseModel:
+    """``section`` with ``values`` in place of its own (command-line options), checked as the
+    config is; ValueError naming ``where`` (the options) and the keys that are wrong."""
+    return _validated(type(section), {**section.model_dump(exclude_unset=True), **values}, where)
+
+
+def _validated(model: type[BaseModel], data: dict, where: str) -> BaseModel:
     try:
-        cfg = RunConfig.model_validate(_expand(data, ""))
+        return model.model_validate(data)
     except ValidationError as exc:
         lines = [f"  {'.'.join(map(str, e['loc']))}: {e['msg']}" if e["loc"] else
                  f"  {e['msg'].removeprefix('Value error, ')}" for e in exc.errors()]
-        raise ValueError(f"config {where}: invalid\n" + "\n".join(lines)) from None
+        raise ValueError(f"{where}: invalid\n" + "\n".join(lines)) from None
     except ValueError as exc:
-        raise ValueError(f"config {where}: invalid\n{exc}") from None
-    return cfg if base is None else _rebased(cfg, Path(base))
+        raise ValueError(f"{where}: invalid\n{exc}") from None
 
 
 class _UniqueKeyLoader(yaml.SafeLoader):

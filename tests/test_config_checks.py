@@ -1,7 +1,8 @@
 """`config check` refuses what the run would use wrongly or refuse later: an observed map that
 is one of the simulations, mask keys its kind ignores, a YAML key given twice, thresholds that
-are not finite or increasing (or uniform keys beside explicit ones) and a map chunk larger than
-the simulations; D weights by least squares are allowed."""
+are not increasing (or uniform keys beside explicit ones), infinite or NaN numbers anywhere, and
+a map chunk larger than the simulations, in the config or as ``--chunk-size``; D weights by
+least squares are allowed."""
 
 import numpy as np
 import pytest
@@ -131,6 +132,33 @@ def test_a_chunk_larger_than_the_simulations_is_refused(tmp_path):
     assert load(tmp_path, "simulate", chunk_size=24).simulate.chunk_size == 24
     few = {k: v for k, v in RUN["simulate"].items() if k != "chunk_size"}
     assert load(tmp_path, simulate={**few, "sims": {"start": 4, "stop": 12}}).simulate.chunk_size == 16
+
+
+def test_a_chunk_size_option_is_checked_as_the_config_is(tmp_path, monkeypatch, capsys):
+    """``--chunk-size`` larger than the sims is refused as the same key in the config is, before
+    anything is written; within them it replaces the config's."""
+    monkeypatch.chdir(tmp_path)
+    path = tmp_path / "run.yaml"
+    path.write_text(yaml.safe_dump(RUN))
+    assert cli.main(["simulate", str(path), "--chunk-size", "2048", "--quiet"]) == 2
+    assert capsys.readouterr().err.splitlines()[-2:] == [
+        "ensemble simulate: error: --chunk-size 2048: invalid",
+        "  chunk_size 2048 exceeds the number of sims, 24 (sims 0-23): give chunk_size at most 24"]
+    assert not (tmp_path / "maps.zarr").exists()
+    assert cli.main(["simulate", str(path), "--chunk-size", "12", "--quiet"]) == 0
+    assert store.Table(tmp_path / "maps.zarr", None).chunk == 12
+
+
+@pytest.mark.parametrize("section, key, value", [
+    ("generator", "fwhm_arcmin", float("inf")),
+    ("measure", "mask", {"kind": "galactic-cut", "latitude_deg": float("nan")}),
+    ("infer", "nu_range", [float("-inf"), 2.0]),
+    ("report", "alpha_nu", float("nan")),
+])
+def test_infinite_or_nan_numbers_are_refused_in_every_section(tmp_path, section, key, value):
+    where = f"{section}.{key}" + (".latitude_deg" if key == "mask" else ".0" if key == "nu_range" else "")
+    with pytest.raises(ValueError, match=rf"\n  {where.replace('.', '[.]')}: Input should be a finite number"):
+        load(tmp_path, section, **{key: value}) if section in RUN else load(tmp_path, **{section: {key: value}})
 
 
 def test_least_squares_weights_measure_a_cap_without_positive_weights(tmp_path, monkeypatch, capsys):
