@@ -237,7 +237,7 @@ def test_results_and_reports_inside_a_zarr_store_are_refused(tmp_path, capsys, i
     assert sorted(p.name for p in maps.iterdir()) == before
 
 
-def test_a_noise_store_of_another_nside_is_refused_at_measure_time(tmp_path, capsys):
+def test_a_noise_store_of_another_nside_is_refused_before_anything_is_measured(tmp_path, capsys):
     from ensemble import generators, pipeline
     from ensemble.ensembles import Generated
 
@@ -247,7 +247,7 @@ def test_a_noise_store_of_another_nside_is_refused_at_measure_time(tmp_path, cap
     assert cli.main(["run", str(config), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert f"noise store {noise}: Nside 8, but the maps ({tmp_path / 'maps.zarr'}) are Nside 32" in err, err
-    assert "noise" not in query.groups(tmp_path / "results.zarr")
+    assert not (tmp_path / "results.zarr").exists()
 
 
 def test_maps_of_too_low_an_lmax_for_spectra_are_reported_without(tmp_path, capsys):
