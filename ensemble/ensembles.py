@@ -100,6 +100,7 @@ class MapStore:
                       "rerun the command that builds it)")
             raise ValueError(f"map store {self.path}: {missing.size} sims are not written (first: "
                              f"{missing[:5].tolist()}); {advice}")
+        store.Table(self.path, None).check_lost("rerun the command that built the store to write them again")
         self.positions = np.flatnonzero(complete)
         self.sims = ids[self.positions]
         if sims is not None:  # a subset, in the store's order

@@ -237,6 +237,7 @@ def _inferred_sims(results, group: str, sims) -> xr.Dataset:
     it lacks."""
     from . import query
 
+    store.Table(results, f"{group}/sims").check_lost("rerun `ensemble measure` to measure them again")
     table = query.open_part(results, group, "sims")
     if sims is None:
         return table

@@ -32,6 +32,7 @@ import shutil
 import socket
 import time
 import uuid
+import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -340,16 +341,84 @@ def _trim(group: zarr.Group) -> None:
             arr.resize((keep, *arr.shape[1:]))
 
 
+def _chunk_file(folder: Path, arr: zarr.Array, index: int) -> tuple[Path, int | None]:
+    """The file of sim chunk ``index`` of ``arr`` (stored in ``folder``; the other dims in one
+    chunk) and its size in bytes if the array is stored uncompressed (else None)."""
+    key = arr.metadata.chunk_key_encoding.encode_chunk_key((index,) + (0,) * (arr.ndim - 1))
+    raw = [type(c).__name__ for c in arr.metadata.codecs] == ["BytesCodec"]
+    return folder / key, int(np.prod(arr.chunks)) * arr.dtype.itemsize if raw else None
+
+
+def lost_chunks(folder: Path, node: zarr.Group, complete: np.ndarray, chunk: int) -> dict[int, list[str]]:
+    """The sim chunks marked complete (any sim of them) whose file is missing or of another
+    size in some array of the table ``node`` (in ``folder``), with those arrays' names: a
+    chunk file deleted, or a copy of the store taken while it was written."""
+    lost: dict[int, list[str]] = {}
+    arrays = [a for a in _sim_arrays(node) if a.basename not in ("sim", "complete")]
+    for index in np.unique(np.flatnonzero(complete) // chunk):
+        for arr in arrays:
+            file, size = _chunk_file(folder / arr.basename, arr, int(index))
+            try:
+                bad = size is not None and file.stat().st_size != size
+            except FileNotFoundError:
+                bad = True
+            if bad:
+                lost.setdefault(int(index), []).append(arr.basename)
+    return lost
+
+
+def describe_lost(lost: dict[int, list[str]], sims: np.ndarray, chunk: int) -> str:
+    """``N sims (ids …; arrays …)`` of the chunks ``lost`` (:func:`lost_chunks`)."""
+    ids = np.concatenate([sims[i * chunk:(i + 1) * chunk] for i in sorted(lost)])
+    names = sorted({name for names in lost.values() for name in names})
+    shown = ", ".join(map(str, ids[:8].tolist())) + (", …" if ids.size > 8 else "")
+    return f"{ids.size} sims (ids {shown}; arrays {', '.join(names)})"
+
+
+class LostChunksWarning(UserWarning):
+    """Chunks marked complete whose files are missing or truncated: they are written again."""
+
+
+def _open_table_group(path: Path, group: str | None, mode: str) -> zarr.Group:
+    """The zarr group of a table; ValueError naming the store if a folder of it is not read as
+    an array or a group (its ``zarr.json`` lost) or it lacks ``sim`` or ``complete``."""
+    folder = path / group if group else path
+    node = zarr.open_group(path, mode=mode, path=group or "", zarr_format=3)
+    with warnings.catch_warnings():  # zarr warns of each folder it cannot read: named below
+        warnings.simplefilter("ignore")
+        known = {name for name, _ in node.members()}
+    broken = sorted({p.name for p in folder.iterdir() if p.is_dir() and p.name not in known} |
+                    {name for name in ("sim", "complete") if name not in known})
+    if broken:
+        raise ValueError(f"store {folder}: the metadata of the arrays {broken} is missing ({folder / broken[0]}"
+                         "/zarr.json): the store is damaged; delete it (or this group) and rerun the command that "
+                         "made it")
+    return node
+
+
 class Table:
     """An open table of simulations (see the module doc) in the store ``path`` (group ``group``,
-    or the root): ids ``sims`` by position, ``complete`` flags and the chunk size."""
+    or the root): ids ``sims`` by position, ``complete`` flags and the chunk size. A table
+    missing an array's metadata is an error naming it."""
 
     def __init__(self, path, group: str | None):
         self.path, self.group = Path(path), group
-        node = zarr.open_group(self.path, mode="r", path=group or "", zarr_format=3)
+        node = _open_table_group(self.path, group, "r")
         self.sims = node["sim"][:]
         self.complete = node["complete"][:]
         self.chunk = int(node["complete"].chunks[0])
+        self._node, self._folder = node, self.path / group if group else self.path
+
+    def lost(self) -> dict[int, list[str]]:
+        """:func:`lost_chunks` of this table."""
+        return lost_chunks(self._folder, self._node, self.complete, self.chunk)
+
+    def check_lost(self, advice: str) -> None:
+        """ValueError naming the sims whose complete chunks lost files, and ``advice``."""
+        lost = self.lost()
+        if lost:
+            raise ValueError(f"store {self._folder}: the files of {describe_lost(lost, self.sims, self.chunk)} "
+                             f"are missing or truncated; {advice}")
 
     def pending(self) -> list[tuple[int, int]]:
         return pending_chunks(self.complete, self.chunk)
@@ -446,7 +515,7 @@ def open_table(path, group: str | None, template: Callable[[], xr.Dataset], sims
         if group:
             _require_groups(path, str(Path(group).parent))
         os.rename(tmp, node)
-    group_node = zarr.open_group(path, mode="r+", path=group or "", zarr_format=3)
+    group_node = _open_table_group(path, group, "r+")
     _trim(group_node)
     try:
         check_attrs(label, dict(group_node.attrs), attrs)
@@ -458,7 +527,16 @@ def open_table(path, group: str | None, template: Callable[[], xr.Dataset], sims
     new = ids[~np.isin(ids, group_node["sim"][:])]
     if new.size:
         _extend(group_node, new)
-    return Table(path, group)
+    table = Table(path, group)
+    lost = table.lost()
+    if lost:  # written again by this run
+        warnings.warn(f"{label}: the files of {describe_lost(lost, table.sims, table.chunk)} are missing or "
+                      "truncated though marked complete; writing them again", LostChunksWarning, stacklevel=2)
+        flags = group_node["complete"]
+        for index in lost:
+            flags[index * table.chunk:(index + 1) * table.chunk] = False
+        table = Table(path, group)
+    return table
 
 
 def open_dataset(path, group: str | None = None) -> xr.Dataset:

@@ -1,6 +1,6 @@
 """The promises of the stores (docs/reliability.md), each tested the hard way: two writers at
 once, kills swept over the creation of a group, a full disk and a read-only file system at
-every write, Ctrl-C, and a changed observed map."""
+every write, Ctrl-C, a changed observed map, and chunk files or array metadata lost."""
 
 import errno
 import os
@@ -355,6 +355,45 @@ def test_a_lost_observed_chunk_is_an_error_for_measure(tmp_path, capsys):
             chunk.unlink()
     assert cli.main(["measure", str(config), "--quiet"]) == 2
     assert "its observed map does not match its recorded hash" in capsys.readouterr().err
+
+
+def test_lost_or_truncated_chunk_files_are_refused_by_readers_and_rewritten_by_a_rerun(tmp_path, reference, capsys):
+    """Chunk files marked complete but deleted or truncated (a cleanup, or a copy taken while
+    the store was written) are named by the readers (measure of the maps, infer of the
+    results), and a rerun of the writer writes them again: the stores then equal the reference."""
+    config = write_config(tmp_path)
+    maps, results = tmp_path / "maps.zarr", tmp_path / "results.zarr"
+    assert cli.main(["simulate", str(config), "--quiet"]) == 0
+    (maps / "maps" / "c" / "3" / "0" / "0").unlink()  # sims 24-31
+    assert cli.main(["measure", str(config), "--quiet"]) == 2
+    assert (f"error: store {maps}: the files of 8 sims (ids 24, 25, 26, 27, 28, 29, 30, 31; arrays maps) are "
+            "missing or truncated; rerun the command that built the store") in capsys.readouterr().err
+    assert cli.main(["simulate", str(config), "--quiet"]) == 0
+    assert "writing them again" in capsys.readouterr().err
+    assert cli.main(["measure", str(config), "--quiet"]) == 0
+    (results / "cut" / "sims" / "D" / "c" / "1").unlink()  # sims 8-15
+    alpha = results / "cut" / "sims" / "alpha" / "c" / "5" / "0"
+    alpha.write_bytes(alpha.read_bytes()[:40])  # sims 40-47
+    assert cli.main(["infer", str(config), "--quiet"]) == 2
+    assert ("the files of 16 sims (ids 8, 9, 10, 11, 12, 13, 14, 15, …; arrays D, alpha) are missing or truncated; "
+            "rerun `ensemble measure`") in capsys.readouterr().err
+    assert cli.main(["measure", str(config)]) == 0
+    assert "measure cut: 16/16 sims" in capsys.readouterr().err
+    assert_complete_and_equal(tmp_path, reference)
+    assert cli.main(["infer", str(config), "--quiet"]) == 0
+
+
+@pytest.mark.parametrize("array", ["complete", "D"])
+def test_a_lost_array_metadata_file_is_named(tmp_path, capsys, array):
+    config = write_config(tmp_path, _with(RUN, "simulate", sims={"start": 0, "stop": 16}))
+    assert cli.main(["simulate", str(config), "--quiet"]) == 0 and cli.main(["measure", str(config), "--quiet"]) == 0
+    (tmp_path / "results.zarr" / "cut" / "sims" / array / "zarr.json").unlink()
+    for command in ("measure", "infer"):
+        assert cli.main([command, str(config), "--quiet"]) == 2
+        assert capsys.readouterr().err.splitlines() == [
+            f"ensemble {command}: error: store {tmp_path / 'results.zarr' / 'cut' / 'sims'}: the metadata of the "
+            f"arrays ['{array}'] is missing ({tmp_path / 'results.zarr' / 'cut' / 'sims' / array}/zarr.json): the "
+            "store is damaged; delete it (or this group) and rerun the command that made it"]
 
 
 def test_measure_sims_select_from_a_store(tmp_path, reference):
