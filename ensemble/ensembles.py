@@ -113,10 +113,11 @@ class MapStore:
             self.positions, self.sims = self.positions[keep], self.sims[keep]
         self.failed = sorted(failed & set(ids.tolist()))
         self.nside = int(self._attrs["nside"])
+        self.revised = dict(self._attrs.get("revised", {}))  # sim → times prepared again (its files changed)
 
     def attrs(self) -> dict:
         return {k: v for k, v in self._attrs.items()
-                if k not in (*PROVENANCE_KEYS, "chunk_size", "failed_sims", "notes", "inputs")}
+                if k not in (*PROVENANCE_KEYS, "chunk_size", "failed_sims", "notes", "inputs", "revised")}
 
     def draw_batch(self, ids, dtype=np.float32) -> np.ndarray:
         """Maps of ``ids`` ``(n, 3, npix)`` as stored (float32), in ``dtype``."""

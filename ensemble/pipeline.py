@@ -186,6 +186,25 @@ def _measure_observed(ensemble, spec: MeasurementSpec, results: Path, group: str
     return True
 
 
+def _unmark_revised(ensemble, results: Path, part: str, table: store.Table) -> store.Table:
+    """The table with the sims whose maps were prepared again since they were measured (their
+    input files changed: the map store's ``revised`` counts, against those the table records)
+    marked not measured, with a warning; the table then records the map store's counts."""
+    revised = getattr(ensemble, "revised", {})
+    seen = store.read_attrs(results, part).get("maps_revised", {})
+    stale = [int(s) for s, n in revised.items() if seen.get(s, 0) != n]
+    measured = table.sims[table.complete]
+    stale = sorted(set(stale) & set(measured.tolist()))
+    if stale:
+        warnings.warn(f"result store {results} {part}: the maps of {len(stale)} sims were prepared again since they "
+                      f"were measured (their files changed; ids {first_ids(stale)}): measuring them again",
+                      stacklevel=3)
+        table = store.unmark(results, part, stale)
+    if revised != seen:
+        store.set_attrs(results, {"maps_revised": revised}, part)
+    return table
+
+
 def measure(ensemble, results, spec: MeasurementSpec, *, group: str = "default", chunk_size: int | None = None,
             executor: Executor | None = None, config: dict | None = None) -> list[int]:
     """Measure every sim of ``ensemble`` not yet complete in ``results``/``group``, and its
@@ -211,6 +230,7 @@ def measure(ensemble, results, spec: MeasurementSpec, *, group: str = "default",
         table = store.open_table(results, f"{group}/sims", partial(spec.template, ensemble.nside), ensemble.sims,
                                  chunk=chunk, attrs={**attrs, **provenance_attrs(config)},
                                  label=f"result store {results} group {group!r}")
+        table = _unmark_revised(ensemble, results, f"{group}/sims", table)
         pending = table.pending()
         if pending:  # what was inferred from the group no longer holds
             store.remove_parts(results, group, DERIVED_PARTS)
@@ -537,6 +557,8 @@ def _open_ingested(kind: str, path: Path, ensemble, sims, config: dict | None) -
     if changed:
         warnings.warn(f"map store {path}: the files of {len(changed)} sims changed since they were prepared (ids "
                       f"{first_ids(changed)}): they are prepared again", IngestWarning, stacklevel=3)
+        revised = store.read_attrs(path).get("revised", {})  # before the sims are unmarked: see measure
+        store.set_attrs(path, {"revised": {**revised, **{str(s): revised.get(str(s), 0) + 1 for s in changed}}})
         table = store.unmark(path, None, changed)
     chunks = table.chunks()
     todo = {int(s): (chunks, int(p)) for p, s in enumerate(table.sims) if not table.complete[p]}

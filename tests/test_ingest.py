@@ -12,7 +12,7 @@ import xarray as xr
 import yaml
 import zarr
 
-from ensemble import cli, config, lookalike, masks, pipeline, planck, runs, statistics
+from ensemble import cli, config, lookalike, masks, pipeline, planck, runs, statistics, store
 from ensemble.compute import Executor
 from ensemble.ensembles import MapStore
 from ensemble.measurement import MeasurementSpec
@@ -247,13 +247,17 @@ def test_an_observed_file_changed_since_the_store_was_made_is_refused(tmp_path, 
 
 def test_a_sim_whose_file_changed_is_prepared_again(tmp_path, datadir, capsys):
     """A sim file rewritten after its sim was prepared (a header fixed as a note advised, a
-    file replaced) is prepared again by the next ingest, equal to a fresh ingest of the files."""
+    file replaced) is prepared again by the next ingest, equal to a fresh ingest of the files,
+    and the results measured from it are measured again by the next measure."""
     from astropy.io import fits
 
     data = tmp_path / "data"
     shutil.copytree(datadir, data)
-    cfg = write_config(tmp_path / "a.yaml", run_config(data, {"cmb+noise": tmp_path / "maps.zarr"}))
+    measure = {"results": str(tmp_path / "results.zarr"), "thresholds": {"num": 5}, "directions_nside": 1}
+    cfg = write_config(tmp_path / "a.yaml", {**run_config(data, {"cmb+noise": tmp_path / "maps.zarr"}),
+                                             "measure": measure})
     assert cli.main(["ingest", cfg, "--quiet"]) == 0
+    assert cli.main(["measure", cfg, "--quiet"]) == 0
     changed = data / planck.CMB_PATTERN.format(method="smica", k=PAIRS[1])
     with fits.open(changed, mode="update") as hdul:
         for name in ("Q_STOKES", "U_STOKES"):
@@ -264,10 +268,21 @@ def test_a_sim_whose_file_changed_is_prepared_again(tmp_path, datadir, capsys):
     assert f"the files of 1 sims changed since they were prepared (ids [{PAIRS[1]}])" in out.err
     assert cli.main(["ingest", cfg, "--quiet"]) == 0
     assert "prepared 0 now" in capsys.readouterr().out
-    fresh = write_config(tmp_path / "b.yaml", run_config(data, {"cmb+noise": tmp_path / "fresh.zarr"}))
+    fresh = write_config(tmp_path / "b.yaml", {**run_config(data, {"cmb+noise": tmp_path / "fresh.zarr"}),
+                                               "measure": {**measure, "results": str(tmp_path / "fresh-results.zarr")}})
     assert cli.main(["ingest", fresh, "--quiet"]) == 0
     np.testing.assert_array_equal(open_maps(tmp_path / "maps.zarr").maps.values,
                                   open_maps(tmp_path / "fresh.zarr").maps.values)
+    # the results of the changed sim are measured again, and only they
+    assert cli.main(["measure", cfg, "--quiet"]) == 0
+    assert (f"the maps of 1 sims were prepared again since they were measured (their files changed; ids "
+            f"[{PAIRS[1]}]): measuring them again") in capsys.readouterr().err
+    assert cli.main(["measure", cfg]) == 0
+    assert "measured 0 chunks" in capsys.readouterr().out
+    assert cli.main(["measure", fresh, "--quiet"]) == 0
+    again, new = (store.open_dataset(tmp_path / name, "default/sims") for name in ("results.zarr", "fresh-results.zarr"))
+    for name in ("alpha", "D"):
+        np.testing.assert_array_equal(again[name].values, new[name].values)
 
 
 def test_a_sim_of_a_killed_run_whose_file_changed_is_prepared_again(tmp_path, datadir, monkeypatch, capsys):
