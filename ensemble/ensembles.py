@@ -147,11 +147,24 @@ class MapStore:
         return held
 
 
-def noise_store(path, nside: int, maps) -> MapStore:
-    """The noise-only map store at ``path``, refused unless at ``nside``, the Nside of the maps
-    ``maps`` (a label) whose noise it is."""
+def noise_store(path, maps) -> MapStore:
+    """The noise-only map store at ``path``, refused unless it is like the ensemble ``maps``
+    whose noise it is (Nside, field, units), another store than theirs, and holds an observed
+    map (the noise of the data, which the noise-only group compares with its simulations)."""
     noise = MapStore(path)
-    if noise.nside != nside:
-        raise ValueError(f"noise store {path}: Nside {noise.nside}, but the maps ({maps}) are Nside {nside}; give a "
-                         f"noise store at Nside {nside}")
+    label = getattr(maps, "path", "streamed")
+    if noise.nside != maps.nside:
+        raise ValueError(f"noise store {path}: Nside {noise.nside}, but the maps ({label}) are Nside {maps.nside}; "
+                         f"give a noise store at Nside {maps.nside}")
+    mine, theirs = noise.attrs(), maps.attrs()
+    for key in ("field", "units"):
+        if key in mine and key in theirs and mine[key] != theirs[key]:
+            raise ValueError(f"noise store {path}: {key} {mine[key]!r}, but the maps ({label}) have {theirs[key]!r}; "
+                             "give the store of these maps' noise")
+    if hasattr(maps, "path") and noise.path.resolve() == Path(maps.path).resolve():
+        raise ValueError(f"noise store {path}: is the store of the maps themselves; give the store of their "
+                         "noise-only simulations")
+    if store.observed_map(noise.path) is None:
+        raise ValueError(f"noise store {path}: holds no observed map (the noise of the data, e.g. the half-mission "
+                         "half-difference), which the noise-only group compares with the simulations")
     return noise

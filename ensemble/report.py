@@ -134,7 +134,7 @@ def spectra(maps_path, mask, *, nsims: int = 100, apodization_deg: float = 5.0, 
     against each of its first ``nsims`` sims (``gamma``, ``gamma_median``,
     :func:`ensemble.powerspec.signal_to_noise_of_sum`)."""
     from .beams import gaussian_beam
-    from .ensembles import noise_store
+    from .ensembles import MapStore, noise_store
     from .powerspec import ensemble_spectra, signal_to_noise_of_sum
 
     observed = store.observed_map(maps_path)
@@ -151,7 +151,7 @@ def spectra(maps_path, mask, *, nsims: int = 100, apodization_deg: float = 5.0, 
                            data=data)
     out = out.isel(band=out.l_max.values <= 2 * nside).compute()
     if noise is not None:
-        noise = noise_store(noise, nside, maps_path)
+        noise = noise_store(noise, MapStore(maps_path))
         noise_maps = store.open_dataset(noise.path).maps.isel(sim=noise.positions[:nsims])
         gamma = signal_to_noise_of_sum(data.sel(field="u") if "field" in data.coords else data[0],
                                        noise_maps.isel(field=0).compute(), mask)

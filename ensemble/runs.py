@@ -222,8 +222,7 @@ def _result_tasks(cfg: RunConfig, executor) -> list:
     m, rep, out = cfg.measure, cfg.report, []
     ensembles = {m.group: lambda: measured_ensemble(cfg)}
     if m.noise_store is not None:
-        ensembles[m.noise_group] = lambda: noise_store(m.noise_store, measured_ensemble(cfg).nside,
-                                                       measured_store(cfg) or "streamed")
+        ensembles[m.noise_group] = lambda: noise_store(m.noise_store, measured_ensemble(cfg))
     for group, ensemble in ensembles.items():
         def measure(group=group, ensemble=ensemble) -> str | None:
             ens = ensemble()

@@ -250,6 +250,31 @@ def test_a_noise_store_of_another_nside_is_refused_before_anything_is_measured(t
     assert not (tmp_path / "results.zarr").exists()
 
 
+@pytest.mark.parametrize("case, error", [
+    ("units", "noise store {noise}: units 'uK', but the maps ({maps}) have 'dimensionless'; give the store of these "
+              "maps' noise"),
+    ("no observed", "noise store {noise}: holds no observed map (the noise of the data"),
+    ("the maps' own", "noise store {maps}: is the store of the maps themselves; give the store of their noise-only "
+                      "simulations"),
+])
+def test_a_noise_store_unlike_the_maps_is_refused(tmp_path, capsys, case, error):
+    """A noise store of other units, without an observed map, or the maps' own store would give
+    a γ of no meaning (or an inference that cannot be made): refused before anything is measured."""
+    from ensemble import generators, pipeline, store
+    from ensemble.ensembles import Generated
+
+    noise, maps = tmp_path / "noise.zarr", tmp_path / "maps.zarr"
+    gen = generators.GaussianSI(generators.toy_spectrum(95), 32, root_seed=3)
+    pipeline.simulate(Generated(gen, range(4), observed=None if case == "no observed" else (gen, 99)), noise)
+    if case == "units":
+        store.set_attrs(noise, {"units": "uK"})
+    given = maps if case == "the maps' own" else noise
+    config = write_config(tmp_path, {**SMALL, "measure": {**SMALL["measure"], "noise_store": str(given)}})
+    assert cli.main(["run", str(config), "--quiet"]) == 2
+    assert error.format(noise=noise, maps=maps) in capsys.readouterr().err
+    assert not (tmp_path / "results.zarr").exists()
+
+
 def test_maps_of_too_low_an_lmax_for_spectra_are_reported_without(tmp_path, capsys):
     """At lmax 4 no spectrum band fits: the report is made without spectra, saying why."""
     data = {**SMALL, "generator": {**SMALL["generator"], "lmax": 4},
