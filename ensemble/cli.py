@@ -69,8 +69,8 @@ def _headline(out: Path) -> str:
     import json
 
     n = json.loads((out / "summary.json").read_text())
-    extra = "".join(f", {label} {n[key]:.4g}" for key, label in (("gamma", "gamma"), ("D_noise_median_sims",
-                                                                 "noise-only median D")) if key in n)
+    extra = "".join(f", {label} {'undefined' if n[key] is None else f'{n[key]:.4g}'}" for key, label in
+                    (("gamma", "gamma"), ("D_noise_median_sims", "noise-only median D")) if key in n)
     return (f"{n['n_sims']} sims, mask {n['mask']} (f_sky {n['fsky']:.3f}): alpha Fisher p {n['alpha_fisher_p']:.4g}, "
             f"calibrated p {n['alpha_calibrated_p']:.4g}; D {n['D']:.4g} (p {n['D_p']:.4g}, sims' median "
             f"{n['D_median_sims']:.4g}){extra}\nreport: {out / 'report.html'}")

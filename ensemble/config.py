@@ -236,8 +236,8 @@ class MeasureConfig(_Model):
     patches: PatchesConfig | None = Field(None, description="patches of the local statistics (alpha_local, "
                                           "alpha_transported, D_local, ...); default: none")
     chunk_size: int | None = Field(None, ge=1, description="sims per result chunk; default 16")
-    statistics: list[str] | None = Field(None, description="names of the table of statistics; default: alpha, "
-                                         "trace, D (V2 needs maps with second derivatives)")
+    statistics: list[str] | None = Field(None, min_length=1, description="names of the table of statistics; "
+                                         "default: alpha, trace, D (V2 needs maps with second derivatives)")
     noise_store: Path | None = Field(None, description="a noise-only map store, measured with the same settings "
                                                        "into group <group>-noise (its D against the data's)")
 
@@ -251,6 +251,14 @@ class MeasureConfig(_Model):
     def _noise_group(self):
         if self.noise_store is not None:
             check_group_name(self.noise_group)
+        return self
+
+    @model_validator(mode="after")
+    def _statistics(self):
+        if self.statistics is not None:  # names the table holds; local ones only with patches
+            from .statistics import select
+
+            select(self.statistics, self.patches is not None)
         return self
 
     @property

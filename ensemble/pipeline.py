@@ -269,6 +269,10 @@ def _inferred_sims(results, group: str, sims) -> xr.Dataset:
     return table.sel(sim=ids)
 
 
+INFERRED = ("alpha", "D")
+"""The statistics every inference (and report) is made of."""
+
+
 def infer(results, group: str | None = None, *, estimator: str = "add-one", limits: str = "index",
           nu_range: tuple[float, float] = (-2.0, 2.0), beta: bool = True, sims=None,
           config: dict | None = None) -> xr.Dataset:
@@ -282,6 +286,11 @@ def infer(results, group: str | None = None, *, estimator: str = "add-one", limi
     observed = query.open_part(results, group, "observed")
     chosen, sims = sims, _inferred_sims(results, group, sims)
     options = {"estimator": estimator, "limits": limits, "nu_range": tuple(nu_range), "beta": beta}
+    lacking = [name for name in INFERRED if name not in sims.attrs.get("statistics", INFERRED)]
+    if lacking:
+        raise ValueError(f"{results}/{group}: measures {sims.attrs['statistics']}, not {lacking}: infer compares "
+                         f"{' and '.join(INFERRED)} (and beside them the other statistics); measure them too "
+                         "(measure.statistics), into another group")
     nu = sims.nu.values
     if not sims.nu.sel(nu=statistics.nu_window(*nu_range)).size:
         raise ValueError(f"nu range [{nu_range[0]:g}, {nu_range[1]:g}] holds no threshold of {results}/{group} "

@@ -220,6 +220,10 @@ def _result_tasks(cfg: RunConfig, executor) -> list:
     from .pipeline import Task
 
     m, rep, out = cfg.measure, cfg.report, []
+    lacking = [name for name in pipeline.INFERRED if m.statistics is not None and name not in m.statistics]
+    if lacking:
+        raise ValueError(f"measure.statistics {m.statistics}: a run infers from {' and '.join(pipeline.INFERRED)}, "
+                         f"not {lacking}: add them, or run `ensemble measure` alone")
     ensembles = {m.group: lambda: measured_ensemble(cfg)}
     if m.noise_store is not None:
         ensembles[m.noise_group] = lambda: noise_store(m.noise_store, measured_ensemble(cfg))

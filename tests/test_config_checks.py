@@ -161,6 +161,40 @@ def test_infinite_or_nan_numbers_are_refused_in_every_section(tmp_path, section,
         load(tmp_path, section, **{key: value}) if section in RUN else load(tmp_path, **{section: {key: value}})
 
 
+@pytest.mark.parametrize("statistics, patches, error", [
+    (["alpha", "Dee"], None, r"measure: Value error, unknown statistics \['Dee'\]; the table holds \['alpha', "),
+    (["alpha", "D", "alpha_local"], None, r"measure: Value error, the local statistics \['alpha_local'\] need "
+                                          r"patches \(measure\.patches in the config\)$"),
+    ([], None, r"measure\.statistics: List should have at least 1 item"),
+])
+def test_statistics_the_measurement_would_refuse_are_refused(tmp_path, statistics, patches, error):
+    with pytest.raises(ValueError, match=rf"\n  {error}"):
+        load(tmp_path, "measure", statistics=statistics, **({"patches": patches} if patches else {}))
+    assert load(tmp_path, "measure", statistics=["alpha_local", "D", "alpha"],
+                patches={"nside": 2}).measure.statistics == ["alpha_local", "D", "alpha"]
+
+
+def test_a_run_without_alpha_or_d_is_refused_before_any_step(tmp_path, monkeypatch, capsys):
+    """infer and the report are made of α and D: a run of other statistics stops before it
+    simulates; `measure` alone measures them, and `infer` of them says what it lacks."""
+    monkeypatch.chdir(tmp_path)
+    data = {**RUN, "simulate": {**RUN["simulate"], "sims": {"start": 0, "stop": 8}},
+            "measure": {**RUN["measure"], "statistics": ["V0", "V1"]}}
+    path = tmp_path / "run.yaml"
+    path.write_text(yaml.safe_dump(data))
+    assert cli.main(["run", str(path), "--quiet"]) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        "ensemble run: error: measure.statistics ['V0', 'V1']: a run infers from alpha and D, not ['alpha', 'D']: "
+        "add them, or run `ensemble measure` alone"]
+    assert not (tmp_path / "maps.zarr").exists()
+    assert cli.main(["simulate", str(path), "--quiet"]) == 0 and cli.main(["measure", str(path), "--quiet"]) == 0
+    assert cli.main(["infer", str(path), "--quiet"]) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        "ensemble infer: error: results.zarr/default: measures ['V0', 'V1'], not ['alpha', 'D']: infer compares "
+        "alpha and D (and beside them the other statistics); measure them too (measure.statistics), into another "
+        "group"]
+
+
 def test_least_squares_weights_measure_a_cap_without_positive_weights(tmp_path, monkeypatch, capsys):
     """A polar cap (b > 36°) has no positive D weights: the default refuses it, least squares measure it."""
     monkeypatch.chdir(tmp_path)

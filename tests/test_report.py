@@ -161,3 +161,16 @@ def test_a_noise_store_of_another_nside_is_refused(reported, tmp_path):
     footprint = masks.Footprint(masks.galactic_cut(NSIDE, 12.7))
     with pytest.raises(ValueError, match=r"noise store .*noise8.zarr: Nside 8, but the maps .* are Nside 32"):
         report.spectra(results.parent / "maps.zarr", footprint, nsims=4, noise=tmp_path / "noise8.zarr")
+
+
+def test_an_undefined_gamma_is_said_in_the_headline(tmp_path):
+    """Noise above the data's rms leaves γ undefined (null in summary.json): the headline says
+    so instead of failing after the report is written."""
+    import json
+
+    from ensemble import cli
+
+    numbers = {"n_sims": 4, "mask": "full-sky", "fsky": 1.0, "alpha_fisher_p": 0.5, "alpha_calibrated_p": 0.5,
+               "D": 1.1, "D_p": 0.4, "D_median_sims": 1.2, "gamma": None, "D_noise_median_sims": 1.05}
+    (tmp_path / "summary.json").write_text(json.dumps(numbers))
+    assert ", gamma undefined, noise-only median D 1.05\nreport: " in cli._headline(tmp_path)
