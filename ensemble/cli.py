@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import math
 import os
 import sys
 import warnings
@@ -283,6 +284,8 @@ def _sensitivity(args) -> int:
     from .compute import Executor
     from .report import write_sensitivity_page
 
+    if len(set(args.gamma)) < len(args.gamma):
+        raise ValueError(f"--gamma {' '.join(f'{g:g}' for g in args.gamma)}: a gamma is given twice")
     summary = pipeline.sensitivity(
         args.out, dust=args.dust, dust_fwhm_arcmin=args.dust_fwhm_arcmin, anisotropy=args.anisotropy, nside=args.nside,
         fwhm_arcmin=args.fwhm_arcmin, gammas=args.gamma, nsims=args.nsims, thresholds=args.thresholds,
@@ -383,16 +386,20 @@ def build_parser() -> argparse.ArgumentParser:
     sens = sub.add_parser("sensitivity", help="the toy nSI study: an nSI map plus SI noise at several gamma "
                           "against SI simulations of its spectrum")
     sens.add_argument("--dust", help="FFP10 353 GHz dust Q/U file (default: a synthetic dust-like nSI map)")
-    sens.add_argument("--dust-fwhm-arcmin", type=float, default=5.0, help="beam of the dust file")
-    sens.add_argument("--anisotropy", type=float, default=0.1, help="strength of the synthetic map's alignment")
-    sens.add_argument("--nside", type=int, default=128)
-    sens.add_argument("--fwhm-arcmin", type=float, default=60.0)
-    sens.add_argument("--gamma", type=float, nargs="+", default=[float("inf"), 2.0, 1.0, 0.5])
-    sens.add_argument("--nsims", type=int, default=1000)
-    sens.add_argument("--thresholds", type=int, default=33)
-    sens.add_argument("--fsky", type=float, default=0.6, help="keep the quietest fraction of Nside-16 superpixels")
-    sens.add_argument("--std-threshold", type=float, help="or keep superpixels with std below this (map units, e.g. 6 uK)")
-    sens.add_argument("--seed", type=int, default=2026)
+    sens.add_argument("--dust-fwhm-arcmin", type=_number(low=0), default=5.0, help="beam of the dust file")
+    sens.add_argument("--anisotropy", type=_number(low=0), default=0.1,
+                      help="strength of the synthetic map's alignment")
+    sens.add_argument("--nside", type=_nside, default=128)
+    sens.add_argument("--fwhm-arcmin", type=_number(low=0), default=60.0)
+    sens.add_argument("--gamma", type=_number(above=0, infinite=True), nargs="+",
+                      default=[float("inf"), 2.0, 1.0, 0.5], help="signal-to-noise ratios (inf: no noise)")
+    sens.add_argument("--nsims", type=_number(int, low=2), default=1000)
+    sens.add_argument("--thresholds", type=_number(int, low=2), default=33)
+    sens.add_argument("--fsky", type=_number(above=0, high=1), default=0.6,
+                      help="keep the quietest fraction of Nside-16 superpixels")
+    sens.add_argument("--std-threshold", type=_number(above=0),
+                      help="or keep superpixels with std below this (map units, e.g. 6 uK)")
+    sens.add_argument("--seed", type=_number(int, low=0), default=2026)
     sens.add_argument("--out", default="sensitivity")
     sens.add_argument("--quiet", action="store_true")
     sens.set_defaults(func=_sensitivity)
@@ -407,12 +414,38 @@ def _error_line(exc: BaseException) -> str:
     return str(exc)
 
 
-def _positive(text: str) -> int:
-    """An argparse type: an integer ≥ 1."""
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
+def _number(kind=float, low: float = -math.inf, above: float | None = None, high: float = math.inf,
+            infinite: bool = False):
+    """An argparse type: a finite number of ``kind`` (or +inf, if ``infinite``) in [low, high]
+    and, if given, > ``above``."""
+    bounds = " and ".join(filter(None, (f">= {low:g}" if low > -math.inf else "", f"> {above:g}" if above is not None
+                                        else "", f"<= {high:g}" if high < math.inf else "")))
+    wanted = f"{'an integer' if kind is int else 'a number'}{' ' + bounds if bounds else ''}{' or inf' * infinite}"
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {wanted}, got {text!r}") from None
+        if value == math.inf and infinite:
+            return value
+        if not (math.isfinite(value) and low <= value <= high and (above is None or value > above)):
+            raise argparse.ArgumentTypeError(f"expected {wanted}, got {text!r}")
+        return value
+
+    return parse
+
+
+def _nside(text: str) -> int:
+    """An argparse type: an Nside (a power of 2) of at least 16, the superpixels of the study's mask."""
+    value = _number(int, low=16)(text)
+    if value & (value - 1):
+        raise argparse.ArgumentTypeError(f"expected a power of 2 >= 16, got {text!r}")
     return value
+
+
+_positive = _number(int, low=1)
+"""An argparse type: an integer >= 1."""
 
 
 GC_THRESHOLD = 50_000

@@ -1,9 +1,10 @@
-"""The toy nSI sensitivity study: band-pass, dust mask, noise scaling, and loss of power with γ."""
+"""The toy nSI sensitivity study: band-pass, dust mask, noise scaling, loss of power with γ, and
+its options checked."""
 
 import numpy as np
 import pytest
 
-from ensemble import masks, sensitivity, statistics
+from ensemble import cli, masks, sensitivity, statistics
 from ensemble.compute import Executor
 
 
@@ -57,8 +58,6 @@ def test_command_writes_results_figures_and_summary(tmp_path):
 
     import xarray as xr
 
-    from ensemble import cli
-
     out = tmp_path / "sens"
     assert cli.main(["sensitivity", "--nside", "32", "--nsims", "20", "--thresholds", "11", "--gamma", "inf", "1",
                      "--out", str(out), "--quiet"]) == 0
@@ -68,3 +67,27 @@ def test_command_writes_results_figures_and_summary(tmp_path):
     np.testing.assert_array_equal([r["D_p"] for r in summary["rows"]], stored.D.sel(result="p").values)
     for name in ("sensitivity_alpha", "sensitivity_D", "sensitivity_spectra"):
         assert (out / f"{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("option, value, message", [
+    ("--gamma", "-1", "argument --gamma: expected a number > 0 or inf, got '-1'"),
+    ("--gamma", "nan", "argument --gamma: expected a number > 0 or inf, got 'nan'"),
+    ("--fsky", "1.5", "argument --fsky: expected a number > 0 and <= 1, got '1.5'"),
+    ("--nside", "48", "argument --nside: expected a power of 2 >= 16, got '48'"),
+    ("--nside", "8", "argument --nside: expected an integer >= 16, got '8'"),
+    ("--nsims", "0", "argument --nsims: expected an integer >= 2, got '0'"),
+    ("--thresholds", "1", "argument --thresholds: expected an integer >= 2, got '1'"),
+    ("--fwhm-arcmin", "-60", "argument --fwhm-arcmin: expected a number >= 0, got '-60'"),
+    ("--anisotropy", "nan", "argument --anisotropy: expected a number >= 0, got 'nan'"),
+])
+def test_options_out_of_their_range_are_one_line_naming_them(tmp_path, capsys, option, value, message):
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["sensitivity", "--out", str(tmp_path / "out"), option, value])
+    assert exit_.value.code == 2
+    assert capsys.readouterr().err.splitlines()[-1] == f"ensemble sensitivity: error: {message}"
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_gamma_given_twice_is_refused(tmp_path, capsys):
+    assert cli.main(["sensitivity", "--out", str(tmp_path / "out"), "--gamma", "inf", "inf"]) == 2
+    assert capsys.readouterr().err.splitlines() == ["ensemble sensitivity: error: --gamma inf inf: a gamma is given twice"]
