@@ -135,6 +135,14 @@ def test_invalid_config_fails_before_any_work(tmp_path, capsys):
     assert "not valid YAML at line 3, column 8" in capsys.readouterr().err
     assert cli.main(["demo", str(tmp_path / "broken.yaml")]) == 2
     assert "is a file; give a folder" in capsys.readouterr().err
+    store_dir = tmp_path / "a.zarr"
+    store_dir.mkdir()
+    (store_dir / "zarr.json").write_text('{"zarr_format": 3, "node_type": "group"}')
+    for folder, said in ((store_dir, "is a zarr store; give another folder"),
+                         (store_dir / "sub", f"is inside the zarr store {store_dir}; choose a path outside it")):
+        assert cli.main(["demo", str(folder)]) == 2
+        assert said in capsys.readouterr().err
+    assert sorted(p.name for p in store_dir.iterdir()) == ["zarr.json"]
     (tmp_path / "empty.yaml").write_text("")
     assert cli.main(["run", str(tmp_path / "empty.yaml")]) == 2
     assert "nothing to run" in capsys.readouterr().err
