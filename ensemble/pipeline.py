@@ -127,11 +127,13 @@ def _check_no_gap(path: Path, sims: np.ndarray) -> None:
 def simulate(ensemble, path, *, chunk_size: int = 16, executor: Executor | None = None,
              config: dict | None = None) -> list[int]:
     """Create, append to or resume the map store at ``path`` so that it holds every sim of
-    ``ensemble`` (and its observed map). chunk_size: sims per chunk (fixed at creation);
-    config: the run's configuration, recorded as a hash. Returns the start positions of the
-    chunks written by this call."""
+    ``ensemble`` (and its observed map). chunk_size: sims per chunk (fixed at creation: an
+    existing store keeps its own); config: the run's configuration, recorded as a hash.
+    Returns the start positions of the chunks written by this call."""
     executor = _resolve(executor)
     path = Path(path)
+    if (path / "zarr.json").exists() and "chunk_size" in store.read_attrs(path):
+        chunk_size = int(store.read_attrs(path)["chunk_size"])
     attrs = {**ensemble.attrs(), "chunk_size": chunk_size, **provenance_attrs(config)}
     check_memory(executor, task_bytes(ensemble.nside, attrs.get("lmax", default_lmax(ensemble.nside)), chunk_size),
                  f"simulate {path}")

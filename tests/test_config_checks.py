@@ -136,7 +136,7 @@ def test_a_chunk_larger_than_the_simulations_is_refused(tmp_path):
 
 def test_a_chunk_size_option_is_checked_as_the_config_is(tmp_path, monkeypatch, capsys):
     """``--chunk-size`` larger than the sims is refused as the same key in the config is, before
-    anything is written; within them it replaces the config's."""
+    anything is written; within them it replaces the config's, and the store keeps it."""
     monkeypatch.chdir(tmp_path)
     path = tmp_path / "run.yaml"
     path.write_text(yaml.safe_dump(RUN))
@@ -147,6 +147,11 @@ def test_a_chunk_size_option_is_checked_as_the_config_is(tmp_path, monkeypatch, 
     assert not (tmp_path / "maps.zarr").exists()
     assert cli.main(["simulate", str(path), "--chunk-size", "12", "--quiet"]) == 0
     assert store.Table(tmp_path / "maps.zarr", None).chunk == 12
+    more = tmp_path / "more.yaml"  # the store keeps its chunks for the config's (8) and more sims
+    more.write_text(yaml.safe_dump({**RUN, "simulate": {**RUN["simulate"], "sims": {"start": 0, "stop": 30}}}))
+    assert cli.main(["simulate", str(more), "--quiet"]) == 0
+    assert store.Table(tmp_path / "maps.zarr", None).chunk == 12
+    assert store.Table(tmp_path / "maps.zarr", None).complete.all()
 
 
 @pytest.mark.parametrize("section, key, value", [
