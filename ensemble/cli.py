@@ -175,7 +175,9 @@ def _results_target(args):
     return cfg, m.results, args.group or m.group
 
 
-def _infer_options(args, cfg) -> dict:
+def _infer_options(args, cfg, held: dict | None = None) -> dict:
+    """The inference options of ``infer`` / ``report``: the config's (or ``held``, those of an
+    inference made before, or the defaults) with the command line's in place of them."""
     from .config import InferConfig, overridden
     from .runs import measured_ids
 
@@ -186,7 +188,7 @@ def _infer_options(args, cfg) -> dict:
     given = {k: v for k, v in given.items() if v is not None}
     where = " ".join(f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, tuple) else v}"
                      for k, v in given.items())
-    options = overridden(cfg.infer if cfg else InferConfig(), where, **given).model_dump()
+    options = overridden(cfg.infer if cfg else InferConfig(**(held or {})), where, **given).model_dump()
     return {**options, "sims": measured_ids(cfg) if cfg else None}
 
 
@@ -229,10 +231,14 @@ def _report(args) -> int:
                             / group))
     noise = cfg.measure.noise_store if cfg is not None else None
     noise = noise if noise is not None and cfg.measure.noise_group in query.groups(results) else None
+    held = None  # a result store alone: its inference's options stand unless the command line gives others
+    if cfg is None and "inference" in query.groups(results)[group]:
+        attrs = query.open_part(results, group, "inference").attrs
+        held = {k: attrs[f"infer_{k}"] for k in ("estimator", "limits", "nu_range", "beta") if f"infer_{k}" in attrs}
     written = pipeline.report(results, group, out, maps=maps, footprint=footprint,
                               spectra_sims=rep.spectra_sims if args.spectra_sims is None else args.spectra_sims,
-                              apodization_deg=rep.apodization_deg,
-                              alpha_nu=rep.alpha_nu, reinfer=args.reinfer, infer_options=_infer_options(args, cfg),
+                              apodization_deg=rep.apodization_deg, alpha_nu=rep.alpha_nu, reinfer=args.reinfer,
+                              infer_options=_infer_options(args, cfg, held),
                               config=runs.recorded(cfg, "generator", "measure", "infer") if cfg else None,
                               noise=noise, noise_group=cfg.measure.noise_group if noise is not None else None,
                               config_text=dump_config(cfg) if cfg else None)

@@ -419,3 +419,20 @@ def test_report_does_not_serve_an_inference_made_with_other_options(tmp_path):
     assert cli.main(["report", str(config), "--quiet"]) == 0  # the config asks for add-one
     held = store.open_dataset(tmp_path / "results.zarr", "cut/inference")
     assert str(held.pvalue_estimator.values) == "add-one"
+
+
+def test_report_of_a_result_store_serves_its_inference_as_made(tmp_path):
+    """Given the result store alone (no config), report keeps the inference made with the
+    options given to infer; options on its own command line replace them."""
+    config = write_config(tmp_path, _with(RUN, "simulate", sims={"start": 0, "stop": 24}))
+    for step in ("simulate", "measure"):
+        assert cli.main([step, str(config), "--quiet"]) == 0
+    results = tmp_path / "results.zarr"
+    assert cli.main(["infer", str(results), "--quiet", "--nu-range", "0", "0", "--estimator", "exact"]) == 0
+    made = store.open_dataset(results, "cut/inference").alpha_fisher_p.values
+    assert cli.main(["report", str(results), "--out", str(tmp_path / "report"), "--quiet"]) == 0
+    held = store.open_dataset(results, "cut/inference")
+    assert held.alpha_fisher_p.values == made and held.attrs["infer_nu_range"] == [0, 0]
+    assert str(held.pvalue_estimator.values) == "exact"
+    assert cli.main(["report", str(results), "--out", str(tmp_path / "report"), "--quiet", "--nu-range", "-1", "1"]) == 0
+    assert store.open_dataset(results, "cut/inference").attrs["infer_nu_range"] == [-1, 1]
