@@ -112,6 +112,9 @@ def _config_command(args) -> int:
     if args.action == "show":
         sys.stdout.write(dump_config(cfg))
     else:
+        from .runs import generated
+
+        generated(cfg, [])  # the generators' own parameters, checked as they are built
         print(f"config {args.config}: valid")
     return 0
 

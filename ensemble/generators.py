@@ -175,14 +175,21 @@ def build_generator(kind: str, **settings) -> MapGenerator:
     found = available_generators()
     if kind not in found:
         raise ValueError(f"unknown generator kind {kind!r}; known: {sorted(found)}")
+    from pydantic import ConfigDict, ValidationError, validate_call
+
     factory = found[kind].load()
     try:
         inspect.signature(factory).bind(**settings)
     except TypeError as exc:
         accepted = [p for p in inspect.signature(factory).parameters if p not in settings]
         raise ValueError(f"generator {kind!r}: {exc} (its parameters: {accepted})") from None
+    checked = validate_call(factory, config=ConfigDict(strict=True, allow_inf_nan=False,
+                                                        arbitrary_types_allowed=True))  # by its annotations
     try:
-        return factory(**settings)
+        return checked(**settings)
+    except ValidationError as exc:
+        wrong = "; ".join(f"{'.'.join(map(str, e['loc']))} {e['input']!r}: {e['msg']}" for e in exc.errors())
+        raise ValueError(f"generator {kind!r}: {wrong}") from None
     except (TypeError, ValueError) as exc:
         given = {k: v for k, v in settings.items() if v is not None}
         raise ValueError(f"generator {kind!r} with {given}: {exc}") from None

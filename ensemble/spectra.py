@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .beams import gaussian_beam
+from .conventions import SKY_FIELDS
 from .generators import GaussianSI, PlantedAnisotropy, toy_spectrum
 
 UNITS = {"uK2": 1.0, "K2": 1e12}
@@ -156,6 +157,8 @@ def _spectrum_and_transfer(nside: int, lmax: int | None, fwhm_arcmin: float, pix
     lmax = 3 * int(nside) - 1 if lmax is None else int(lmax)
     if spectrum not in ("toy", "planck2018"):
         raise ValueError(f"spectrum {spectrum!r}: expected toy or planck2018")
+    if field not in SKY_FIELDS:
+        raise ValueError(f"field {field!r}: expected one of {SKY_FIELDS}")
     if spectrum == "toy":
         cl, units = toy_spectrum(lmax), "dimensionless"
     else:

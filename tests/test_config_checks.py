@@ -200,6 +200,26 @@ def test_a_run_without_alpha_or_d_is_refused_before_any_step(tmp_path, monkeypat
         "group"]
 
 
+@pytest.mark.parametrize("section, params, error", [
+    ("generator", {"second_derivatives": "false"},
+     "generator 'gaussian-si': second_derivatives 'false': Input should be a valid boolean"),
+    ("observed", {"strength": float("nan")}, "generator 'planted': strength nan: Input should be a finite number"),
+    ("generator", {"field": "t"}, "field 't': expected one of ('T', 'E', 'B')"),
+])
+def test_generator_parameters_are_checked_by_config_check(tmp_path, capsys, section, params, error):
+    """A generator's own parameters are checked by their types (a string is not a boolean: the
+    maps got second derivatives from "false") when `config check` builds the generators."""
+    if section == "generator":
+        data = {**RUN, "generator": {**RUN["generator"], "params": params}}
+    else:
+        data = {**RUN, "simulate": {**RUN["simulate"], "observed": {**RUN["simulate"]["observed"], "params": params}}}
+    path = tmp_path / "run.yaml"
+    path.write_text(yaml.safe_dump(data))
+    assert cli.main(["config", "check", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ensemble config: error: generator ") and error in err, err
+
+
 def test_least_squares_weights_measure_a_cap_without_positive_weights(tmp_path, monkeypatch, capsys):
     """A polar cap (b > 36°) has no positive D weights: the default refuses it, least squares measure it."""
     monkeypatch.chdir(tmp_path)
