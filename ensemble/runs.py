@@ -20,8 +20,9 @@ def generator(cfg: GeneratorConfig):
 def generated(cfg: RunConfig, sims) -> Generated:
     """Simulations ``sims`` of the run's generator, with the observed map of ``simulate.observed``."""
     observed = cfg.simulate.observed if cfg.simulate is not None else None
+    sims_generator = generator(cfg.generator)  # first: an error in the shared settings names it
     obs = None if observed is None else (generator(observed.generator(cfg.generator)), observed.sim)
-    return Generated(generator(cfg.generator), sims, obs,
+    return Generated(sims_generator, sims, obs,
                      describe={"fwhm_arcmin": cfg.generator.fwhm_arcmin, "pixwin": cfg.generator.pixwin})
 
 
