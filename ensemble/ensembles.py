@@ -103,6 +103,7 @@ class MapStore:
         store.Table(self.path, None).check_lost("rerun the command that built the store to write them again")
         self.positions = np.flatnonzero(complete)
         self.sims = ids[self.positions]
+        self._held = (self.sims, self.positions)  # draw_batch serves every complete sim (a chunk may hold others)
         if sims is not None:  # a subset, in the store's order
             wanted = store.sim_ids(sims)
             absent = wanted[~np.isin(wanted, self.sims)]
@@ -130,12 +131,13 @@ class MapStore:
         return out.astype(dtype, copy=False)
 
     def _positions(self, ids: np.ndarray) -> np.ndarray:
-        order = np.argsort(self.sims)
-        at = np.searchsorted(self.sims, ids, sorter=order)
+        sims, positions = self._held
+        order = np.argsort(sims)
+        at = np.searchsorted(sims, ids, sorter=order)
         found = order[np.minimum(at, order.size - 1)]
-        if not np.array_equal(self.sims[found], ids):
-            raise KeyError(f"map store {self.path}: no sim {ids[self.sims[found] != ids][:5].tolist()}")
-        return self.positions[found]
+        if not np.array_equal(sims[found], ids):
+            raise KeyError(f"map store {self.path}: no sim {ids[sims[found] != ids][:5].tolist()}")
+        return positions[found]
 
     def observed(self) -> tuple[np.ndarray, dict] | None:
         """The stored observed map and its attrs; None if the store has none, an error if its

@@ -405,6 +405,21 @@ def test_measure_sims_select_from_a_store(tmp_path, reference):
     np.testing.assert_array_equal(sims.alpha.values, reference[2]["sims/alpha"][10:30])
 
 
+def test_a_group_grown_with_another_range_of_sims_is_measured_and_inferred(tmp_path, reference):
+    """Measuring sims 10-29 into a group that holds 0-19 fills the chunk shared by both (it
+    holds sims of the first range too, which the run draws from the store); each range is then
+    inferred alone, with results equal to the reference."""
+    (tmp_path / "maps.zarr").symlink_to(reference[0] / "maps.zarr")
+    for lo, hi in ((0, 20), (10, 30), (0, 20)):
+        config = write_config(tmp_path, _with(RUN, "measure", sims={"start": lo, "stop": hi}), f"{lo}-{hi}.yaml")
+        assert cli.main(["measure", str(config), "--quiet"]) == 0
+        assert cli.main(["infer", str(config), "--quiet"]) == 0
+        assert int(store.open_dataset(tmp_path / "results.zarr", "cut/inference").nsim) == 20
+    sims = store.open_dataset(tmp_path / "results.zarr", "cut/sims")
+    assert sims.sim.values.tolist() == list(range(30))
+    np.testing.assert_array_equal(sims.alpha.values, reference[2]["sims/alpha"][:30])
+
+
 def test_chunk_size_must_be_positive(tmp_path):
     for bad in ("0", "-3"):
         with pytest.raises(SystemExit):
