@@ -145,7 +145,9 @@ def local_inference(observed: xr.DataArray, sims: xr.DataArray, *, tail: str = "
     finite = np.isfinite(pooled).all(axis=0)
     used = finite.any(axis=-1) if finite.ndim == 2 else finite
     if not used.any():
-        raise ValueError(f"{observed.name}: no patch has a finite value in the data and every simulation")
+        raise ValueError(f"{observed.name}: no patch has a finite value in the data and every simulation (patches "
+                         "of too few pixels for every threshold bin: measure with larger patches, a lower "
+                         "patches.nside or a larger radius_deg, into another group)")
     n = pooled.shape[0]
     stat = _patch_statistics(pooled, finite)
     patch_p = np.where(used, np.sum(stat >= stat[0], axis=0) / n, np.nan)

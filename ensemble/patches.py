@@ -156,11 +156,16 @@ class Layout:
             position[footprint.pixels] = np.arange(footprint.pixels.size)
             members, total = [], []
             for t, f in zip(lat, lon):
-                disc = np.concatenate([np.arange(a, b) for a, b in
-                                       base.query_disc(np.array([np.pi / 2 - t, f]), np.radians(scheme.radius_deg))])
+                disc = np.concatenate([np.arange(a, b) for a, b in  # (no pixel centre in a disc under a pixel)
+                                       base.query_disc(np.array([np.pi / 2 - t, f]), np.radians(scheme.radius_deg))]
+                                      or [np.zeros(0, np.int64)])
                 total.append(disc.size)
                 members.append(position[disc][position[disc] >= 0])
             total = np.array(total)
+        if not np.any(total):
+            size = np.degrees(np.sqrt(4 * np.pi / footprint.mask.size))
+            raise ValueError(f"patches: discs of radius {scheme.radius_deg:g}° hold no pixel centre at Nside "
+                             f"{footprint.nside} (pixels of {size:.2g}°); give a larger radius_deg")
         unmasked = np.array([m.size for m in members])
         fraction = unmasked / np.maximum(total, 1)
         kept = np.flatnonzero((unmasked > 0) & (fraction >= scheme.min_fraction))

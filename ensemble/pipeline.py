@@ -297,7 +297,10 @@ def infer(results, group: str | None = None, *, estimator: str = "add-one", limi
     if not sims.nu.sel(nu=statistics.nu_window(*nu_range)).size:
         raise ValueError(f"nu range [{nu_range[0]:g}, {nu_range[1]:g}] holds no threshold of {results}/{group} "
                          f"(thresholds {nu[0]:g}..{nu[-1]:g}); nothing was written")
-    ds = inference.infer(observed, sims, **options).load()
+    try:
+        ds = inference.infer(observed, sims, **options).load()
+    except ValueError as exc:
+        raise ValueError(f"{results}/{group}: {exc}") from None
     ds = ds.assign_coords(sim_id=("sim_id", sims.sim.values, {"long_name": "the simulations compared with"}))
     attrs = {(f"results_{k}" if k in PROVENANCE_KEYS else k): v for k, v in sims.attrs.items()}
     attrs.update({f"observed_{k}": v for k, v in observed.attrs.items()

@@ -229,6 +229,9 @@ def test_patch_schemes_refuse_bad_settings():
         patches.Patches(nside=3)
     with pytest.raises(ValueError, match="no patch"):
         patches.Patches(nside=1, min_fraction=1.0).layout(masks.Footprint(masks.galactic_cut(16, 30.0)))
+    with pytest.raises(ValueError, match=r"discs of radius 0\.5° hold no pixel centre at Nside 32 \(pixels of "
+                                         r"1\.8°\); give a larger radius_deg"):
+        patches.Patches(nside=4, radius_deg=0.5).layout(masks.Footprint.full_sky(32))
 
 
 @pytest.mark.parametrize("names", [("alpha",), ("D_local",), ("alpha_transported",)])
