@@ -433,6 +433,18 @@ class RunConfig(_Model):
         return self
 
     @model_validator(mode="after")
+    def _check_alpha_nu(self):
+        """The threshold of the report's α figure lies within the measured thresholds."""
+        t = self.measure.thresholds if self.measure is not None else None
+        if t is not None:
+            low, high = (min(t.nu), max(t.nu)) if t.nu is not None else (t.start, t.stop)
+            half = 0.5 * (t.dnu if t.dnu is not None else (high - low) / max(t.num - 1, 1))  # (nu comes with dnu)
+            if not low - half <= self.report.alpha_nu <= high + half:
+                raise ValueError(f"report.alpha_nu {self.report.alpha_nu:g}: outside measure.thresholds "
+                                 f"({low:g}..{high:g})")
+        return self
+
+    @model_validator(mode="after")
     def _check_observed(self):
         """The observed map must not be one of the simulations it is compared with."""
         sim = self.simulate

@@ -266,6 +266,10 @@ def write_report(results, group: str | None, out, *, spectra: xr.Dataset | None 
         sims = sims.sel(sim=result.sim_id.values)
     inference.require_complete(sims)
     sims = sims[[s.name for s in statistics.inferred() if s.name in sims.data_vars]].load()
+    nu, half = sims.nu.values, 0.5 * float(sims.attrs.get("dnu", 0.0))
+    if not nu[0] - half <= alpha_nu <= nu[-1] + half:
+        raise ValueError(f"report.alpha_nu {alpha_nu:g}: outside the thresholds of {results}/{group} "
+                         f"({nu[0]:g}..{nu[-1]:g})")
     out = Path(out)
     store.check_outside_stores(out, "report folder")
     (out / "report.html").unlink(missing_ok=True)  # written last: a report cut short is not current

@@ -220,6 +220,12 @@ def test_generator_parameters_are_checked_by_config_check(tmp_path, capsys, sect
     assert err.startswith("ensemble config: error: generator ") and error in err, err
 
 
+def test_a_report_threshold_outside_the_measured_ones_is_refused(tmp_path):
+    with pytest.raises(ValueError, match=r"\n  report\.alpha_nu 10: outside measure\.thresholds \(-1\.5\.\.1\.5\)$"):
+        load(tmp_path, report={"alpha_nu": 10.0})
+    assert load(tmp_path, report={"alpha_nu": 1.6}).report.alpha_nu == 1.6  # within the last bin
+
+
 def test_least_squares_weights_measure_a_cap_without_positive_weights(tmp_path, monkeypatch, capsys):
     """A polar cap (b > 36°) has no positive D weights: the default refuses it, least squares measure it."""
     monkeypatch.chdir(tmp_path)

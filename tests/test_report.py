@@ -108,6 +108,13 @@ def test_report_options_are_checked(reported, tmp_path, capsys):
 
 
 
+def test_a_figure_threshold_outside_the_measured_ones_is_refused(reported, tmp_path):
+    _, results, _ = reported
+    with pytest.raises(ValueError, match=r"report\.alpha_nu 10: outside the thresholds of .*\(-2\.\.2\)$"):
+        report.write_report(results, None, tmp_path / "r", alpha_nu=10.0)
+    assert not (tmp_path / "r").exists()
+
+
 def test_a_report_cut_short_by_a_full_disk_is_not_current(reported, tmp_path):
     """Every output is written whole: a write that fails (here at a file-size limit, as on a
     full disk) leaves no part of the page, the error names it, and the next report writes it."""
