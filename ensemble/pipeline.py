@@ -691,9 +691,10 @@ def run(tasks, *, until: str | None = None, only: str | None = None) -> Iterator
     yields ``(task, what it did or "complete")`` as each is done."""
     selected = steps_selected(until, only)
     chosen = [t for t in tasks if t.step in selected]
-    if only is not None and not chosen:
-        raise ValueError(f"--only {only}: this config has no {only} step (its steps: "
-                         f"{', '.join(dict.fromkeys(t.step for t in tasks)) or 'none'})")
+    for option, step in (("--only", only), ("--until", until)):
+        if step is not None and step not in {t.step for t in tasks}:
+            raise ValueError(f"{option} {step}: this config has no {step} step (its steps: "
+                             f"{', '.join(dict.fromkeys(t.step for t in tasks)) or 'none'})")
     for task in chosen:
         if task.current is not None and task.current():
             yield task, "complete"

@@ -100,6 +100,10 @@ def test_only_and_until_select_steps(tmp_path, capsys):
     stream = write_config(tmp_path, {**RUN, "measure": {**RUN["measure"], "source": "stream"}}, "stream.yaml")
     assert cli.main(["run", str(stream), "--only", "spectra"]) == 2
     assert "this config has no spectra step" in capsys.readouterr().err
+    assert cli.main(["run", str(config), "--until", "ingest"]) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        "ensemble run: error: --until ingest: this config has no ingest step (its steps: simulate, measure, infer, "
+        "spectra, report)"]
 
 
 def test_inference_uses_the_sims_the_config_names(tmp_path):
