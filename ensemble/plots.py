@@ -94,7 +94,7 @@ def correlation_figure(result: xr.Dataset, name: str = "alpha", ax=None):
 
 
 def spectra_figure(spectra: xr.Dataset, label: str = "data"):
-    """EE bandpowers D_l of the data and the simulations' mean ± 1σ (top) and the residual
+    """Bandpowers D_l (of the maps' field) of the data and the simulations' mean ± 1σ (top) and the residual
     (data − mean)/σ (bottom) from :func:`ensemble.powerspec.ensemble_spectra` with D_l bins."""
     fig = Figure(figsize=(6, 5.5), layout="constrained")
     top, bottom = fig.subplots(2, 1, sharex=True, height_ratios=(2.2, 1))
@@ -104,7 +104,8 @@ def spectra_figure(spectra: xr.Dataset, label: str = "data"):
     top.plot(ell, mean, color="tab:blue", label=f"simulations: mean, 1$\\sigma$ ({spectra.sizes['sim']})")
     top.plot(ell, spectra.data_cl.values, "o", color="k", ms=3, label=label)
     units = spectra.attrs.get("units", "")
-    top.set_ylabel(r"$D_\ell^{EE}$" + (f" [{units}$^2$]" if units and units != "dimensionless" else ""))
+    field = 2 * spectra.attrs.get("field", "E")
+    top.set_ylabel(rf"$D_\ell^{{{field}}}$" + (f" [{units}$^2$]" if units and units != "dimensionless" else ""))
     top.set_title(f"MASTER, {spectra.attrs.get('apodization_fwhm_deg', 0):g}° apodized mask, "
                   f"$f_{{sky}}$ = {spectra.attrs['fsky_w2']:.3f}", fontsize=9)
     top.legend(fontsize=8)

@@ -3,7 +3,7 @@
 :func:`write_report` turns ``<results>/<group>`` (its ``inference``, ``sims`` and ``observed``
 parts) into PNG figures, ``summary.json`` / ``summary.txt`` (:func:`summary`), ``tables.txt``
 (:func:`tables`) and ``report.html`` (:func:`html_page`: one self-contained page); with
-the EE power spectra of a map store (:func:`spectra`: MASTER on the mask apodized by
+the power spectra of a map store (of its field: EE, TT or BB) (:func:`spectra`: MASTER on the mask apodized by
 ``apodization_deg``, and γ with a noise-only store) and the noise-only group, their figures. Figures and
 numbers follow the table of statistics (:data:`ensemble.statistics.STATISTICS`): every
 statistic with a p-value tail gets its figure and its rows.
@@ -111,7 +111,7 @@ def _resolution(ds: xr.Dataset) -> tuple[int, int]:
 
 
 def spectra_skipped(maps_path) -> str | None:
-    """Why the map store ``maps_path`` has no EE spectra (its lmax, or 2·Nside, below the end
+    """Why the map store ``maps_path`` has no spectra (its lmax, or 2·Nside, below the end
     of the first band of :func:`_bands`), or None if it has."""
     return _too_low(maps_path, *_resolution(store.open_dataset(maps_path)))
 
@@ -121,20 +121,22 @@ def _too_low(maps_path, nside: int, lmax: int) -> str | None:
     least = 1 + _band_width(nside)
     if lmax >= least and 2 * nside >= least:
         return None
-    return (f"no EE spectra: map store {maps_path} has lmax {lmax} at Nside {nside}; their first band (l = "
+    return (f"no spectra: map store {maps_path} has lmax {lmax} at Nside {nside}; their first band (l = "
             f"2..{least}) needs an lmax and a 2*Nside of at least {least}")
 
 
 def spectra(maps_path, mask, *, nsims: int = 100, apodization_deg: float = 5.0, noise=None) -> xr.Dataset:
-    """MASTER EE spectra (D_l bands) of the first ``nsims`` complete sims and of the observed
-    map of a map store, on ``mask`` (Footprint or bool ``(npix,)``) apodized by
-    ``apodization_deg``. The beam (spin 2, the store's ``fwhm_arcmin``) is removed; the bands
+    """MASTER spectra (D_l bands) of the maps' field (EE, TT or BB) of the first ``nsims``
+    complete sims and of the observed map of a map store, on ``mask`` (Footprint or bool
+    ``(npix,)``) apodized by ``apodization_deg``. The beam (the store's ``fwhm_arcmin``, of
+    the field's spin: :func:`~ensemble.spectra.beam_spin`) is removed; the bands
     cover l ≤ lmax and those up to 2·Nside are returned, where the estimator is unbiased (see
     :mod:`ensemble.powerspec`). noise: a noise-only map store; then the observed map's γ
     against each of its first ``nsims`` sims (``gamma``, ``gamma_median``,
     :func:`ensemble.powerspec.signal_to_noise_of_sum`)."""
     from .beams import gaussian_beam
     from .ensembles import MapStore, noise_store
+    from .spectra import beam_spin
     from .powerspec import ensemble_spectra, signal_to_noise_of_sum
 
     observed = store.observed_map(maps_path)
@@ -144,7 +146,8 @@ def spectra(maps_path, mask, *, nsims: int = 100, apodization_deg: float = 5.0, 
     nside, lmax = _resolution(ds)
     if (reason := _too_low(maps_path, nside, lmax)) is not None:
         raise ValueError(reason)
-    bl = gaussian_beam(float(ds.attrs.get("fwhm_arcmin", 0.0)), lmax, spin=2)
+    field = ds.attrs.get("field", "E")
+    bl = gaussian_beam(float(ds.attrs.get("fwhm_arcmin", 0.0)), lmax, spin=beam_spin(field))
     sims = ds.maps.isel(sim=np.flatnonzero(ds.complete.values)[:nsims])
     data = xr.DataArray(observed[0], dims=ds.maps.dims[1:])
     out = ensemble_spectra(sims, mask, lmax=lmax, bins=_bands(nside, lmax), bl=bl, fwhm_deg=apodization_deg,
@@ -156,7 +159,7 @@ def spectra(maps_path, mask, *, nsims: int = 100, apodization_deg: float = 5.0, 
         gamma = signal_to_noise_of_sum(data.sel(field="u") if "field" in data.coords else data[0],
                                        noise_maps.isel(field=0).compute(), mask)
         out = out.assign(gamma=gamma.gamma.rename(sim="noise_sim"), gamma_median=gamma.gamma_median)
-    return out.assign_attrs(units=ds.maps.attrs.get("units", ""), maps=str(maps_path))
+    return out.assign_attrs(units=ds.maps.attrs.get("units", ""), maps=str(maps_path), field=field)
 
 
 def checked_footprint(results, group: str, footprint):
@@ -373,7 +376,8 @@ CAPTIONS = {
     "alpha_transported_map": "α of each patch with the tensors parallel-transported to its centre, and log10 of "
                              "its p",
     "D_local_map": "D of each patch and log10 of its p",
-    "spectra": "EE bandpowers of the data and the simulations (MASTER), and the residual",
+    "spectra": "bandpowers of the maps' field (EE, TT or BB) for the data and the simulations (MASTER), and the "
+               "residual",
     "mask": "the mask",
 }
 """Captions of the figures in the page (others are captioned by their names)."""

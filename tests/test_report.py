@@ -78,6 +78,19 @@ def test_spectra_of_the_sims_recover_the_input_spectrum(reported):
     assert beams.gaussian_beam(120.0, lmax, spin=2)[int(spec.l_max[-1])] ** 2 < 0.5
 
 
+def test_spectra_of_t_maps_remove_the_spin_0_beam_and_say_tt(tmp_path, monkeypatch):
+    from ensemble import masks, plots, spectra
+
+    gen = spectra.gaussian_si(nside=16, fwhm_arcmin=120.0, field="T")
+    pipeline.simulate(Generated(gen, range(4), (gen, 99), describe={"fwhm_arcmin": 120.0}), tmp_path / "t.zarr")
+    spins = []
+    real = beams.gaussian_beam
+    monkeypatch.setattr(beams, "gaussian_beam", lambda *a, spin=0: spins.append(spin) or real(*a, spin=spin))
+    spec = report.spectra(tmp_path / "t.zarr", masks.Footprint.full_sky(16), nsims=4)
+    assert spins == [0] and spec.attrs["field"] == "T"
+    assert plots.spectra_figure(spec).get_ylabel() == "$D_\\ell^{TT}$"
+
+
 def test_report_of_a_store_without_maps_or_config(reported, tmp_path, capsys):
     _, results, _ = reported
     out = tmp_path / "bare"

@@ -295,7 +295,7 @@ def test_maps_of_too_low_an_lmax_for_spectra_are_reported_without(tmp_path, caps
     for written in ("written", "complete"):
         assert cli.main(["run", str(config), "--quiet"]) == 0
         out = capsys.readouterr().out
-        note = f"no EE spectra: map store {tmp_path / 'maps.zarr'} has lmax 4 at Nside 32"
+        note = f"no spectra: map store {tmp_path / 'maps.zarr'} has lmax 4 at Nside 32"
         assert f"spectra   {tmp_path / 'results.zarr'}/cut/spectra: {note}" in out, out
         assert f"report.html: {written}" in out, out
     report = tmp_path / "results-report" / "cut"
