@@ -180,8 +180,12 @@ def combine_thresholds(observed: xr.DataArray, sims: xr.DataArray, *, tail: str 
     sign = 1.0 if tail == "lower" else -1.0
     pooled = sign * np.concatenate([np.asarray(observed.transpose("nu").values, np.float64)[None],
                                     np.asarray(sims.transpose("sim", "nu").values, np.float64)])
-    if not np.isfinite(pooled).all():
-        raise ValueError(f"{sims.name}: cannot combine thresholds with non-finite values (data or simulations)")
+    bad = ~np.isfinite(pooled).all(axis=1)
+    if bad.any():
+        which = ", ".join(filter(None, ("the data" if bad[0] else "", f"sims {first_ids(sims.sim.values[bad[1:]])}"
+                                        if bad[1:].any() else "")))
+        raise ValueError(f"{sims.name}: cannot combine thresholds with non-finite values (in {which}): empty "
+                         "threshold bins? narrow the nu range (infer.nu_range)")
     p = _pooled_p(pooled)
     fisher = -2.0 * np.log(p).sum(axis=1)
     fisher_p = float(scipy.stats.combine_pvalues(p[0], method="fisher").pvalue)

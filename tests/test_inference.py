@@ -143,8 +143,11 @@ def test_one_simulation_is_inferred_without_a_beta_fit_or_warnings():
 
 def test_combination_of_non_finite_values_is_refused():
     sims = xr.DataArray([[1.0, np.nan], [2.0, 3.0]], dims=("sim", "nu"), coords={"nu": [0.0, 1.0]}, name="alpha")
-    with pytest.raises(ValueError, match="alpha: cannot combine thresholds with non-finite values"):
+    sims = sims.assign_coords(sim=[7, 8])
+    with pytest.raises(ValueError, match=r"alpha: cannot combine thresholds with non-finite values \(in sims \[7\]\)"):
         inference.combine_thresholds(sims.isel(sim=1, drop=True), sims)
+    with pytest.raises(ValueError, match=r"non-finite values \(in the data, sims \[7\]\): empty threshold bins"):
+        inference.combine_thresholds(sims.isel(sim=0, drop=True), sims)
 
 
 def test_calibration_uses_the_statistic_tail():
