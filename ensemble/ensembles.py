@@ -117,8 +117,9 @@ class MapStore:
         self.revised = dict(self._attrs.get("revised", {}))  # sim → times prepared again (its files changed)
 
     def attrs(self) -> dict:
+        listing = (*self._attrs.get("listing_keys", ()), "listing_keys")  # the source's files as last ingested
         return {k: v for k, v in self._attrs.items()
-                if k not in (*PROVENANCE_KEYS, "chunk_size", "failed_sims", "notes", "inputs", "revised")}
+                if k not in (*PROVENANCE_KEYS, *listing, "chunk_size", "failed_sims", "notes", "inputs", "revised")}
 
     def draw_batch(self, ids, dtype=np.float32) -> np.ndarray:
         """Maps of ``ids`` ``(n, 3, npix)`` as stored (float32), in ``dtype``."""

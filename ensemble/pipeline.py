@@ -558,7 +558,8 @@ def _open_ingested(kind: str, path: Path, ensemble, sims, config: dict | None) -
     table = store.open_table(path, None, template, ids, chunk=1,
                              attrs={**checked, "chunk_size": 1, **provenance_attrs(config)},
                              label=f"map store {path}")
-    store.set_attrs(path, {**ensemble.source.listing(), "unavailable_sims": unavailable.tolist()})
+    listing = {**ensemble.source.listing(), "unavailable_sims": unavailable.tolist()}  # of this run: not compared
+    store.set_attrs(path, {**listing, "listing_keys": sorted(listing)})
     recorded = store.read_attrs(path).get("inputs", {})
     held = _input_stats(ensemble, table.sims[table.complete])
     changed = [int(s) for s, stats in held.items() if recorded.get(s, stats) != stats]

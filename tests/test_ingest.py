@@ -285,6 +285,22 @@ def test_a_sim_whose_file_changed_is_prepared_again(tmp_path, datadir, capsys):
         np.testing.assert_array_equal(again[name].values, new[name].values)
 
 
+def test_a_raw_file_removed_after_ingest_leaves_the_results_usable(tmp_path, datadir, capsys):
+    """The listing of the source's files is recorded with the maps but does not identify them: a
+    sim file removed after it was prepared (its sim still held) does not tie the results to it."""
+    data = tmp_path / "data"
+    shutil.copytree(datadir, data)
+    measure = {"results": str(tmp_path / "results.zarr"), "thresholds": {"num": 5}, "directions_nside": 1}
+    cfg = write_config(tmp_path / "a.yaml", {**run_config(data, {"cmb+noise": tmp_path / "maps.zarr"}),
+                                             "measure": measure})
+    assert cli.main(["ingest", cfg, "--quiet"]) == 0 and cli.main(["measure", cfg, "--quiet"]) == 0
+    (data / planck.CMB_PATTERN.format(method="smica", k=PAIRS[1])).unlink()
+    assert cli.main(["ingest", cfg, "--quiet"]) == 0
+    assert cli.main(["measure", cfg]) == 0
+    assert "measured 0 chunks" in capsys.readouterr().out
+    assert cli.main(["infer", cfg, "--quiet"]) == 0
+
+
 def test_a_sim_of_a_killed_run_whose_file_changed_is_prepared_again(tmp_path, datadir, monkeypatch, capsys):
     """A run killed after writing its sims, before its end (as if by SIGKILL: nothing of the end
     of the run is done), has recorded the stats of their files: a file changed afterwards is
