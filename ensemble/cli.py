@@ -191,8 +191,10 @@ def _infer_options(args, cfg, held: dict | None = None) -> dict:
     given = {k: v for k, v in given.items() if v is not None}
     where = " ".join(f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, tuple) else v}"
                      for k, v in given.items())
-    options = overridden(cfg.infer if cfg else InferConfig(**(held or {})), where, **given).model_dump()
-    return {**options, "sims": measured_ids(cfg) if cfg else None}
+    held = dict(held or {})
+    sims = held.pop("sims", None)
+    options = overridden(cfg.infer if cfg else InferConfig(**held), where, **given).model_dump()
+    return {**options, "sims": measured_ids(cfg) if cfg else sims}
 
 
 def _infer(args) -> int:
@@ -234,10 +236,13 @@ def _report(args) -> int:
                             / group))
     noise = cfg.measure.noise_store if cfg is not None else None
     noise = noise if noise is not None and cfg.measure.noise_group in query.groups(results) else None
-    held = None  # a result store alone: its inference's options stand unless the command line gives others
+    held = None  # a result store alone: its inference's options (and sims) stand unless the command line gives others
     if cfg is None and "inference" in query.groups(results)[group]:
-        attrs = query.open_part(results, group, "inference").attrs
-        held = {k: attrs[f"infer_{k}"] for k in ("estimator", "limits", "nu_range", "beta") if f"infer_{k}" in attrs}
+        made = query.open_part(results, group, "inference")
+        held = {k: made.attrs[f"infer_{k}"] for k in ("estimator", "limits", "nu_range", "beta")
+                if f"infer_{k}" in made.attrs}
+        if made.attrs.get("infer_sims", "all") != "all":
+            held["sims"] = made.sim_id.values.tolist()
     written = pipeline.report(results, group, out, maps=maps, footprint=footprint,
                               spectra_sims=rep.spectra_sims if args.spectra_sims is None else args.spectra_sims,
                               apodization_deg=rep.apodization_deg, alpha_nu=rep.alpha_nu, reinfer=args.reinfer,

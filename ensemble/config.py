@@ -332,7 +332,8 @@ class ReportConfig(_Model):
     maps: Path | None = None
     spectra_sims: int = Field(100, ge=2, description="simulations whose MASTER spectra are shown")
     apodization_deg: float = Field(5.0, ge=0.0, description="FWHM of the mask apodization (degrees)")
-    alpha_nu: float = Field(0.0, description="threshold of the α histogram")
+    alpha_nu: float | None = Field(None, description="threshold of the α histogram; default: the measured "
+                                                     "threshold nearest 0")
 
 
 class SourceConfig(BaseModel):
@@ -340,7 +341,7 @@ class SourceConfig(BaseModel):
     argument of its class (``data_dir``, ``sims_dir``, ``fwhm_arcmin``, …), checked when it is
     built."""
 
-    model_config = ConfigDict(extra="allow", frozen=True, allow_inf_nan=False)
+    model_config = ConfigDict(extra="allow", frozen=True)
 
     name: str
 
@@ -436,7 +437,7 @@ class RunConfig(_Model):
     def _check_alpha_nu(self):
         """The threshold of the report's α figure lies within the measured thresholds."""
         t = self.measure.thresholds if self.measure is not None else None
-        if t is not None:
+        if t is not None and self.report.alpha_nu is not None:
             low, high = (min(t.nu), max(t.nu)) if t.nu is not None else (t.start, t.stop)
             half = 0.5 * (t.dnu if t.dnu is not None else (high - low) / max(t.num - 1, 1))  # (nu comes with dnu)
             if not low - half <= self.report.alpha_nu <= high + half:

@@ -100,10 +100,11 @@ class MapStore:
                       "rerun the command that builds it)")
             raise ValueError(f"map store {self.path}: {missing.size} sims are not written (first: "
                              f"{missing[:5].tolist()}); {advice}")
-        store.Table(self.path, None).check_lost("rerun the command that built the store to write them again")
+        store.check_lost(self.path, group, ids, complete, group["complete"].chunks[0],
+                         "rerun the command that built the store to write them again")
         self.positions = np.flatnonzero(complete)
         self.sims = ids[self.positions]
-        self._held = (self.sims, self.positions)  # draw_batch serves every complete sim (a chunk may hold others)
+        self.held = (self.sims, self.positions)  # draw_batch serves every complete sim (a chunk may hold others)
         if sims is not None:  # a subset, in the store's order
             wanted = store.sim_ids(sims)
             absent = wanted[~np.isin(wanted, self.sims)]
@@ -132,12 +133,12 @@ class MapStore:
         return out.astype(dtype, copy=False)
 
     def _positions(self, ids: np.ndarray) -> np.ndarray:
-        sims, positions = self._held
+        sims, positions = self.held
         order = np.argsort(sims)
         at = np.searchsorted(sims, ids, sorter=order)
         found = order[np.minimum(at, order.size - 1)]
         if not np.array_equal(sims[found], ids):
-            raise KeyError(f"map store {self.path}: no sim {ids[sims[found] != ids][:5].tolist()}")
+            raise ValueError(f"map store {self.path}: holds no sim {ids[sims[found] != ids][:5].tolist()}")
         return positions[found]
 
     def observed(self) -> tuple[np.ndarray, dict] | None:

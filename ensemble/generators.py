@@ -183,8 +183,8 @@ def build_generator(kind: str, **settings) -> MapGenerator:
     except TypeError as exc:
         accepted = [p for p in inspect.signature(factory).parameters if p not in settings]
         raise ValueError(f"generator {kind!r}: {exc} (its parameters: {accepted})") from None
-    checked = validate_call(factory, config=ConfigDict(strict=True, allow_inf_nan=False,
-                                                        arbitrary_types_allowed=True))  # by its annotations
+    checked = validate_call(factory, config=ConfigDict(allow_inf_nan=False, arbitrary_types_allowed=True))
+    # (by its annotations: "false" is False, "maybe" is refused; numpy scalars pass)
     try:
         return checked(**settings)
     except ValidationError as exc:

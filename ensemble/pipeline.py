@@ -132,8 +132,8 @@ def simulate(ensemble, path, *, chunk_size: int = 16, executor: Executor | None 
     Returns the start positions of the chunks written by this call."""
     executor = _resolve(executor)
     path = Path(path)
-    if (path / "zarr.json").exists() and "chunk_size" in store.read_attrs(path):
-        chunk_size = int(store.read_attrs(path)["chunk_size"])
+    held = store.read_attrs(path) if (path / "zarr.json").exists() else {}
+    chunk_size = int(held.get("chunk_size", chunk_size))
     attrs = {**ensemble.attrs(), "chunk_size": chunk_size, **provenance_attrs(config)}
     check_memory(executor, task_bytes(ensemble.nside, attrs.get("lmax", default_lmax(ensemble.nside)), chunk_size),
                  f"simulate {path}")
@@ -193,10 +193,13 @@ def _unmark_revised(ensemble, results: Path, part: str, table: store.Table) -> s
     input files changed: the map store's ``revised`` counts, against those the table records)
     marked not measured, with a warning; the table then records the map store's counts."""
     revised = getattr(ensemble, "revised", {})
+    if not revised:
+        return table
     seen = store.read_attrs(results, part).get("maps_revised", {})
-    stale = [int(s) for s, n in revised.items() if seen.get(s, 0) != n]
-    measured = table.sims[table.complete]
-    stale = sorted(set(stale) & set(measured.tolist()))
+    held = set(ensemble.held[0].tolist())  # a sim whose new files failed: counted once it is held again
+    revised = {**seen, **{s: n for s, n in revised.items() if int(s) in held}}
+    measured = set(table.sims[table.complete].tolist())
+    stale = sorted({int(s) for s, n in revised.items() if seen.get(s, 0) != n} & measured)
     if stale:
         warnings.warn(f"result store {results} {part}: the maps of {len(stale)} sims were prepared again since they "
                       f"were measured (their files changed; ids {first_ids(stale)}): measuring them again",
@@ -315,7 +318,7 @@ def infer(results, group: str | None = None, *, estimator: str = "add-one", limi
 
 
 def report(results, group: str | None, out, *, maps=None, footprint=None, spectra_sims: int = 100,
-           apodization_deg: float = 5.0, alpha_nu: float = 0.0, reinfer: bool = False,
+           apodization_deg: float = 5.0, alpha_nu: float | None = None, reinfer: bool = False,
            infer_options: dict | None = None, config: dict | None = None, noise=None, noise_group: str | None = None,
            config_text: str | None = None) -> list[Path]:
     """Figures, summary and ``report.html`` of ``results``/``group`` in ``out`` (inferring first

@@ -249,7 +249,7 @@ def _noise_figure(results, noise_group: str):
 
 
 def write_report(results, group: str | None, out, *, spectra: xr.Dataset | None = None, footprint=None,
-                 alpha_nu: float = 0.0, noise_group: str | None = None, config_text: str | None = None,
+                 alpha_nu: float | None = None, noise_group: str | None = None, config_text: str | None = None,
                  stores: dict | None = None, notes=()) -> list[Path]:
     """PNG figures, ``summary.json`` / ``summary.txt``, ``tables.txt`` and ``report.html`` of
     ``results``/``group`` in ``out``.
@@ -258,7 +258,8 @@ def write_report(results, group: str | None, out, *, spectra: xr.Dataset | None 
     figure); footprint: the mask (its figure); noise_group: a group of noise-only simulations
     measured alike (their D histogram); config_text: the resolved config; stores: ``{label:
     map store}`` whose provenance the page lists; notes: lines the page shows first (e.g. why
-    it has no spectra); alpha_nu: the threshold of the Beta-fit figure. Returns the paths written."""
+    it has no spectra); alpha_nu: the threshold of the Beta-fit figure (default: the one nearest 0).
+    Returns the paths written."""
     from . import plots
 
     group = query.resolve_group(results, group)
@@ -270,6 +271,7 @@ def write_report(results, group: str | None, out, *, spectra: xr.Dataset | None 
     inference.require_complete(sims)
     sims = sims[[s.name for s in statistics.inferred() if s.name in sims.data_vars]].load()
     nu, half = sims.nu.values, 0.5 * float(sims.attrs.get("dnu", 0.0))
+    alpha_nu = float(min(nu, key=abs)) if alpha_nu is None else alpha_nu
     if not nu[0] - half <= alpha_nu <= nu[-1] + half:
         raise ValueError(f"report.alpha_nu {alpha_nu:g}: outside the thresholds of {results}/{group} "
                          f"({nu[0]:g}..{nu[-1]:g})")

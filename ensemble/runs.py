@@ -231,7 +231,7 @@ def _result_tasks(cfg: RunConfig, executor) -> list:
     for group, ensemble in ensembles.items():
         def measure(group=group, ensemble=ensemble) -> str | None:
             ens = ensemble()
-            if m.noise_store is not None:  # refused before any group is measured
+            if m.noise_store is not None and group == m.group:  # refused before any group is measured
                 ensembles[m.noise_group]()
             return _chunks("measured", pipeline.measure, ens, m.results, spec(m, ens.nside), group=group,
                            chunk_size=m.chunk_size, executor=executor, config=recorded(cfg, "generator", "measure"))()

@@ -375,6 +375,16 @@ def describe_lost(lost: dict[int, list[str]], sims: np.ndarray, chunk: int) -> s
     return f"{ids.size} sims (ids {shown}; arrays {', '.join(names)})"
 
 
+def check_lost(folder: Path, node: zarr.Group, sims: np.ndarray, complete: np.ndarray, chunk: int,
+               advice: str) -> None:
+    """ValueError naming the sims of the table ``node`` whose complete chunks lost files
+    (:func:`lost_chunks`), and ``advice``."""
+    lost = lost_chunks(folder, node, complete, chunk)
+    if lost:
+        raise ValueError(f"store {folder}: the files of {describe_lost(lost, sims, chunk)} are missing or truncated; "
+                         f"{advice}")
+
+
 class LostChunksWarning(UserWarning):
     """Chunks marked complete whose files are missing or truncated: they are written again."""
 
@@ -387,7 +397,8 @@ def _open_table_group(path: Path, group: str | None, mode: str) -> zarr.Group:
     with warnings.catch_warnings():  # zarr warns of each folder it cannot read: named below
         warnings.simplefilter("ignore")
         known = {name for name, _ in node.members()}
-    broken = sorted({p.name for p in folder.iterdir() if p.is_dir() and p.name not in known} |
+    broken = sorted({p.name for p in folder.iterdir() if p.is_dir() and p.name not in known
+                     and not p.name.startswith(".") and p.name != "observed"} |  # (the observed map: its hash)
                     {name for name in ("sim", "complete") if name not in known})
     if broken:
         raise ValueError(f"store {folder}: the metadata of the arrays {broken} is missing ({folder / broken[0]}"
@@ -414,11 +425,9 @@ class Table:
         return lost_chunks(self._folder, self._node, self.complete, self.chunk)
 
     def check_lost(self, advice: str) -> None:
-        """ValueError naming the sims whose complete chunks lost files, and ``advice``."""
-        lost = self.lost()
-        if lost:
-            raise ValueError(f"store {self._folder}: the files of {describe_lost(lost, self.sims, self.chunk)} "
-                             f"are missing or truncated; {advice}")
+        """:func:`check_lost` of this table."""
+        check_lost(self._folder, self._node, self.sims, self.complete, self.chunk, advice)
+
 
     def pending(self) -> list[tuple[int, int]]:
         return pending_chunks(self.complete, self.chunk)
@@ -454,9 +463,9 @@ def _arrays(chunks: Chunks) -> dict:
     from zarr.api.asynchronous import open_group
     from zarr.core.sync import sync
 
-    async def opened() -> dict:
+    async def opened() -> dict:  # every chunk written, even one all of the fill value: a chunk file is a promise
         node = await open_group(store=chunks.path, mode="r+", path=chunks.group, zarr_format=3)
-        return {name: arr async for name, arr in node.arrays()}
+        return {name: arr.with_config({"write_empty_chunks": True}) async for name, arr in node.arrays()}
 
     return sync(opened())
 

@@ -201,14 +201,19 @@ def test_a_run_without_alpha_or_d_is_refused_before_any_step(tmp_path, monkeypat
 
 
 @pytest.mark.parametrize("section, params, error", [
-    ("generator", {"second_derivatives": "false"},
-     "generator 'gaussian-si': second_derivatives 'false': Input should be a valid boolean"),
+    ("generator", {"second_derivatives": "maybe"},
+     "generator 'gaussian-si': second_derivatives 'maybe': Input should be a valid boolean"),
     ("observed", {"strength": float("nan")}, "generator 'planted': strength nan: Input should be a finite number"),
     ("generator", {"field": "t"}, "field 't': expected one of ('T', 'E', 'B')"),
 ])
 def test_generator_parameters_are_checked_by_config_check(tmp_path, capsys, section, params, error):
-    """A generator's own parameters are checked by their types (a string is not a boolean: the
-    maps got second derivatives from "false") when `config check` builds the generators."""
+    """A generator's own parameters are checked and converted by their types (the maps got second
+    derivatives from "false", which now reads False) when `config check` builds the generators."""
+    from ensemble import runs
+
+    converted = {**RUN, "generator": {**RUN["generator"], "params": {"second_derivatives": "false"}}}
+    assert runs.generator(config.parse_config(converted, "converted").generator).attrs()["fields"] == ["u", "u_theta",
+                                                                                                         "u_phi"]
     if section == "generator":
         data = {**RUN, "generator": {**RUN["generator"], "params": params}}
     else:

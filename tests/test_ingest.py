@@ -285,6 +285,33 @@ def test_a_sim_whose_file_changed_is_prepared_again(tmp_path, datadir, capsys):
         np.testing.assert_array_equal(again[name].values, new[name].values)
 
 
+def test_a_changed_sim_whose_new_file_fails_is_measured_once_it_is_held_again(tmp_path, datadir, capsys):
+    """A sim whose file is replaced by an unreadable one is left out by the next ingest (with
+    skip_bad_files) and measure keeps its results; once a readable new file is ingested, measure
+    measures it again."""
+    from astropy.io import fits
+
+    data = tmp_path / "data"
+    shutil.copytree(datadir, data)
+    measure = {"results": str(tmp_path / "results.zarr"), "thresholds": {"num": 5}, "directions_nside": 1}
+    cfg = write_config(tmp_path / "a.yaml", {**run_config(data, {"cmb+noise": tmp_path / "maps.zarr"},
+                                                          skip_bad_files=True), "measure": measure})
+    assert cli.main(["ingest", cfg, "--quiet"]) == 0 and cli.main(["measure", cfg, "--quiet"]) == 0
+    changed = data / planck.CMB_PATTERN.format(method="smica", k=PAIRS[1])
+    good = changed.read_bytes()
+    changed.write_bytes(b"not a FITS file")
+    assert cli.main(["ingest", cfg, "--quiet"]) == 0
+    assert cli.main(["measure", cfg, "--quiet"]) == 0
+    assert "could not be read are left out" in capsys.readouterr().err
+    changed.write_bytes(good)
+    with fits.open(changed, mode="update") as hdul:
+        hdul[1].data["Q_STOKES"] *= 1.5
+    assert cli.main(["ingest", cfg, "--quiet"]) == 0
+    assert cli.main(["measure", cfg, "--quiet"]) == 0
+    assert f"were prepared again since they were measured (their files changed; ids [{PAIRS[1]}])" in \
+        capsys.readouterr().err
+
+
 def test_a_raw_file_removed_after_ingest_leaves_the_results_usable(tmp_path, datadir, capsys):
     """The listing of the source's files is recorded with the maps but does not identify them: a
     sim file removed after it was prepared (its sim still held) does not tie the results to it."""

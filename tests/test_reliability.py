@@ -451,3 +451,17 @@ def test_report_of_a_result_store_serves_its_inference_as_made(tmp_path):
     assert str(held.pvalue_estimator.values) == "exact"
     assert cli.main(["report", str(results), "--out", str(tmp_path / "report"), "--quiet", "--nu-range", "-1", "1"]) == 0
     assert store.open_dataset(results, "cut/inference").attrs["infer_nu_range"] == [-1, 1]
+    part = write_config(tmp_path, _with(RUN, "measure", sims={"start": 0, "stop": 12}), "part.yaml")
+    assert cli.main(["infer", str(part), "--quiet"]) == 0  # 12 of the 24 sims
+    assert cli.main(["report", str(results), "--out", str(tmp_path / "report"), "--quiet"]) == 0
+    assert int(store.open_dataset(results, "cut/inference").nsim) == 12
+
+
+def test_report_of_a_result_store_draws_alpha_at_its_threshold_nearest_zero(tmp_path):
+    data = _with(_with(RUN, "simulate", sims={"start": 0, "stop": 16}), "measure",
+                 thresholds={"start": 0.5, "stop": 2.0, "num": 4})
+    config = write_config(tmp_path, data)
+    for step in ("simulate", "measure"):
+        assert cli.main([step, str(config), "--quiet"]) == 0
+    assert cli.main(["report", str(tmp_path / "results.zarr"), "--out", str(tmp_path / "report"), "--quiet"]) == 0
+    assert (tmp_path / "report" / "alpha_distribution.png").exists()

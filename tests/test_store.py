@@ -264,3 +264,22 @@ def test_a_map_store_path_that_is_a_file_or_missing_is_named(tmp_path):
         MapStore(tmp_path / "maps.zarr")
     with pytest.raises(FileNotFoundError, match=rf"map store {tmp_path / 'none.zarr'}: not found"):
         MapStore(tmp_path / "none.zarr")
+
+
+def test_a_chunk_of_fill_values_is_written_and_not_taken_for_lost(tmp_path):
+    """A chunk whose values all equal the fill value (NaN, 0) is written all the same, so that a
+    chunk file missing is always a lost chunk (zarr skips such chunks by default)."""
+    path = tmp_path / "t.zarr"
+
+    def template():
+        return xr.Dataset({"x": (("sim", "k"), np.zeros((0, 3))), "n": ("sim", np.zeros(0, np.int64))},
+                          coords={"sim": np.zeros(0, np.int64)})
+
+    with store.writing(path, kind="result"):
+        chunks = store.open_table(path, "g/sims", template, range(4), chunk=2, attrs={}, label="t").chunks()
+        chunks.write(xr.Dataset({"x": (("sim", "k"), np.full((2, 3), np.nan)), "n": ("sim", np.zeros(2, np.int64))}),
+                     0, 2)
+        chunks.write(xr.Dataset({"x": (("sim", "k"), np.ones((2, 3))), "n": ("sim", np.ones(2, np.int64))}), 2, 4)
+    assert (path / "g" / "sims" / "x" / "c" / "0" / "0").is_file() and store.Table(path, "g/sims").lost() == {}
+    (path / "g" / "sims" / "n" / "c" / "1").unlink()
+    assert store.Table(path, "g/sims").lost() == {1: ["n"]}
