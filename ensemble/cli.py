@@ -14,11 +14,11 @@ from pathlib import Path
 
 def _config(args):
     """The run config with the command-line overrides (scheduler)."""
-    from .config import ComputeConfig, load_config
+    from .config import load_config, overridden
 
     cfg = load_config(args.config)
     if getattr(args, "scheduler", None):
-        compute = ComputeConfig(**{**cfg.compute.model_dump(), "scheduler": args.scheduler})
+        compute = overridden(cfg.compute, f"--scheduler {args.scheduler}", scheduler=args.scheduler)
         cfg = cfg.model_copy(update={"compute": compute})
     return cfg
 
@@ -112,9 +112,11 @@ def _config_command(args) -> int:
     if args.action == "show":
         sys.stdout.write(dump_config(cfg))
     else:
-        from .runs import generated
+        from .runs import footprint, generated
 
         generated(cfg, [])  # the generators' own parameters, checked as they are built
+        if cfg.measure is not None and (cfg.simulate is not None or cfg.measure.source == "stream"):
+            footprint(cfg.measure.mask, cfg.generator.nside)  # a mask file read at the maps' Nside
         print(f"config {args.config}: valid")
     return 0
 

@@ -88,9 +88,12 @@ class Executor:
                 result = future.result()
                 bar.update(futures[future])
                 yield result
-        except BaseException:
+        except BaseException as exc:
             bar.close()
             self._stop(futures, pool if self.client is None else None)
+            if type(exc).__name__ == "KilledWorker":  # (distributed's: the workers running a task died)
+                raise RuntimeError(f"{label}: the workers that ran a task died ({exc.args[0] if exc.args else exc}); "
+                                   "too little memory per worker? (see the workers' logs); rerun to resume") from None
             raise
         if self.client is None:
             pool.shutdown()

@@ -154,6 +154,9 @@ class ThresholdsConfig(_Model):
                 raise ValueError("dnu is required with explicit nu")
         if self.nu is None and self.num == 1 and self.dnu is None:
             raise ValueError("num: 1 threshold needs dnu (the bin width cannot come from a spacing)")
+        if self.nu is None and self.num == 1 and self.stop != self.start:
+            raise ValueError(f"num: 1 threshold lies at start ({self.start:g}), not between start and stop "
+                             f"({self.stop:g}): give nu: [x] and dnu")
         if self.nu is None and self.num > 1 and not self.stop > self.start:
             raise ValueError(f"stop ({self.stop}) must exceed start ({self.start})")
         return self

@@ -80,6 +80,7 @@ class MapStore:
 
     def __init__(self, path, sims=None):
         self.path = Path(path)
+        self._absolute = self.path.absolute()  # where workers in other folders read it
         if self.path.is_file():
             raise ValueError(f"map store {self.path}: is a file, not a map store (a folder made by `ensemble "
                              "simulate` or `ensemble ingest`)")
@@ -125,7 +126,7 @@ class MapStore:
     def draw_batch(self, ids, dtype=np.float32) -> np.ndarray:
         """Maps of ``ids`` ``(n, 3, npix)`` as stored (float32), in ``dtype``."""
         pos = self._positions(np.asarray(ids, dtype=np.int64))
-        maps = zarr.open_array(self.path / "maps", mode="r")
+        maps = zarr.open_array(self._absolute / "maps", mode="r")
         if pos.size and np.array_equal(pos, np.arange(pos[0], pos[0] + pos.size)):
             out = maps[int(pos[0]):int(pos[-1]) + 1]
         else:

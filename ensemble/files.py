@@ -171,7 +171,14 @@ class FilesSource(Source):
     @property
     def files(self) -> dict[str, dict[int, Path]]:
         if self._files is None:
-            self._files = {p: pattern_ids(self.data_dir, self.patterns[p]) for p in self.parts_read}
+            files = {p: pattern_ids(self.data_dir, self.patterns[p]) for p in self.parts_read}
+            for part, found in files.items():
+                same = [k for k, path in found.items() if absolute(path) == self.observed_file]
+                if same:
+                    raise ValueError(f"files source: the {part} pattern {self.patterns[part]!r} matches the observed "
+                                     f"file {self.observed_file} (as simulation {same[0]}); make the patterns "
+                                     "match the simulations only")
+            self._files = files
         return self._files
 
     def simulation_ids(self) -> np.ndarray:

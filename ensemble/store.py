@@ -434,7 +434,7 @@ class Table:
 
     def chunks(self) -> Chunks:
         """How the tasks of a run write this table's chunks."""
-        return Chunks(str(self.path), self.group or "")
+        return Chunks(str(self.path.absolute()), self.group or "")  # (absolute: workers run in other folders)
 
 
 @dataclass(frozen=True)

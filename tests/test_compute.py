@@ -92,3 +92,19 @@ def test_cli_reports_mismatch(tmp_path, monkeypatch, capsys):
     assert "in the store but the run asks for" in err
     with pytest.raises(FileNotFoundError, match="no-such.zarr"):
         MapStore(tmp_path / "no-such.zarr")
+
+
+def test_workers_killed_by_a_task_are_one_line_saying_what_to_do():
+    """distributed's KilledWorker (the workers running a task died, e.g. out of memory) becomes
+    one line naming the step and the task."""
+    from ensemble.compute import Executor
+
+    class KilledWorker(Exception):
+        pass
+
+    def task(item):
+        raise KilledWorker("_measure_chunk-c47c", "tcp://127.0.0.1:1", 3)
+
+    with pytest.raises(RuntimeError, match=r"^measure g: the workers that ran a task died \(_measure_chunk-c47c\); "
+                                           r"too little memory per worker\?"):
+        list(Executor(progress=False).map(task, [1], label="measure g"))

@@ -114,6 +114,8 @@ def test_merge_keys_may_override(tmp_path):
     ({"nu": [0.0, float("nan")], "dnu": 0.5}, r"measure\.thresholds\.nu\.1: Input should be a finite number"),
     ({"num": 5, "dnu": float("inf")}, r"measure\.thresholds\.dnu: Input should be a finite number"),
     ({"nu": [], "dnu": 0.5}, r"measure\.thresholds\.nu: List should have at least 1 item"),
+    ({"num": 1, "dnu": 0.5}, r"measure\.thresholds: Value error, num: 1 threshold lies at start \(-2\), not between "
+                             r"start and stop \(2\): give nu: \[x\] and dnu"),
     ({"nu": [0, 1], "dnu": 0.5, "num": 9, "start": 5, "stop": 1},
      r"measure\.thresholds: Value error, start, stop, num: not used with explicit nu \(give nu and dnu, or start, "
      r"stop and num\)"),
@@ -229,6 +231,19 @@ def test_a_report_threshold_outside_the_measured_ones_is_refused(tmp_path):
     with pytest.raises(ValueError, match=r"\n  report\.alpha_nu 10: outside measure\.thresholds \(-1\.5\.\.1\.5\)$"):
         load(tmp_path, report={"alpha_nu": 10.0})
     assert load(tmp_path, report={"alpha_nu": 1.6}).report.alpha_nu == 1.6  # within the last bin
+
+
+def test_config_check_reads_the_mask_file_and_the_scheduler_option_is_checked(tmp_path, capsys):
+    path = tmp_path / "run.yaml"
+    path.write_text(yaml.safe_dump({**RUN, "measure": {**RUN["measure"], "mask": {"kind": "file",
+                                                                                  "path": str(tmp_path / "no.npy")}}}))
+    assert cli.main(["config", "check", str(path)]) == 2
+    assert f"mask file {tmp_path / 'no.npy'}" in capsys.readouterr().err
+    path.write_text(yaml.safe_dump(RUN))
+    assert cli.main(["measure", str(path), "--scheduler", "thread"]) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        "ensemble measure: error: --scheduler thread: invalid",
+        "  scheduler must be threads, processes, jobqueue or an address such as tcp://host:8786, got 'thread'"]
 
 
 def test_least_squares_weights_measure_a_cap_without_positive_weights(tmp_path, monkeypatch, capsys):

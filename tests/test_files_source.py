@@ -102,6 +102,17 @@ def test_config_mistakes_are_refused_when_the_source_is_built(planck_files, chan
         get_source("files", **{**planck_files[1], **change})
 
 
+def test_a_pattern_matching_the_observed_file_is_refused(planck_files):
+    """The observed file taken for a simulation would be measured as one of the ensemble."""
+    from ensemble.sources import get_source
+
+    source = get_source("files", **{**planck_files[1], "cmb": "COM_CMB_IQU-smica_00{k}_R3.00_full.fits"})
+    with pytest.raises(ValueError, match=r"files source: the cmb pattern 'COM_CMB_IQU-smica_00\{k\}_R3\.00_full\.fits' "
+                                         r"matches the observed file .*smica_0016_R3\.00_full\.fits \(as simulation "
+                                         r"16\); make the patterns match the simulations only"):
+        source.simulation_ids()
+
+
 def test_named_columns_must_be_in_the_file(planck_files):
     from ensemble.healpix_fits import FitsFormatError
     from ensemble.sources import get_source

@@ -283,3 +283,16 @@ def test_a_chunk_of_fill_values_is_written_and_not_taken_for_lost(tmp_path):
     assert (path / "g" / "sims" / "x" / "c" / "0" / "0").is_file() and store.Table(path, "g/sims").lost() == {}
     (path / "g" / "sims" / "n" / "c" / "1").unlink()
     assert store.Table(path, "g/sims").lost() == {1: ["n"]}
+
+
+def test_what_workers_get_names_stores_by_absolute_paths(tmp_path, monkeypatch):
+    """A config's relative store paths are the client's: the chunk writers and map reads that
+    go to workers (which run in other folders) hold them absolute."""
+    monkeypatch.chdir(tmp_path)
+    gen = generators.GaussianSI(generators.toy_spectrum(23), 8, root_seed=3)
+    pipeline.simulate(Generated(gen, range(4), (gen, 99)), "maps.zarr")
+    maps, chunks = MapStore("maps.zarr"), store.Table("maps.zarr", None).chunks()
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    assert chunks.path == str(tmp_path / "maps.zarr") and str(maps.path) == "maps.zarr"
+    np.testing.assert_array_equal(maps.draw_batch([1]), gen.draw_batch([1], dtype=np.float32))
