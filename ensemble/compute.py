@@ -190,9 +190,23 @@ def scheduler(kind: str = "threads", *, num_threads: int | None = None, n_worker
                 yield executor
         else:
             with Client(kind) as client:
-                yield Executor(client, progress=progress)
+                yield Executor(client, progress=progress, start=lambda: _wait_for_workers(client, kind))
     finally:
         logger.setLevel(level)
+
+
+WORKER_WAIT = 60.0
+"""Seconds a run on a scheduler's address waits for its first worker."""
+
+
+def _wait_for_workers(client, address: str) -> None:
+    """RuntimeError unless a worker is connected to the scheduler at ``address`` within
+    :data:`WORKER_WAIT` seconds (a run would otherwise wait without a word)."""
+    try:
+        client.wait_for_workers(1, timeout=WORKER_WAIT)
+    except TimeoutError:
+        raise RuntimeError(f"scheduler {address}: no worker connected in {WORKER_WAIT:g} s; start workers "
+                           f"(`dask worker {address}`)") from None
 
 
 @contextmanager

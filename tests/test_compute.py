@@ -108,3 +108,14 @@ def test_workers_killed_by_a_task_are_one_line_saying_what_to_do():
     with pytest.raises(RuntimeError, match=r"^measure g: the workers that ran a task died \(_measure_chunk-c47c\); "
                                            r"too little memory per worker\?"):
         list(Executor(progress=False).map(task, [1], label="measure g"))
+
+
+def test_a_scheduler_without_workers_is_one_line_not_a_wait(monkeypatch):
+    from distributed import LocalCluster
+
+    monkeypatch.setattr(compute, "WORKER_WAIT", 1.0)
+    with LocalCluster(n_workers=0, dashboard_address=None, protocol="tcp", host="127.0.0.1") as cluster:
+        with compute.scheduler(cluster.scheduler_address, progress=False) as executor:
+            with pytest.raises(RuntimeError, match=rf"^scheduler {cluster.scheduler_address}: no worker connected in "
+                                                   r"1 s; start workers \(`dask worker tcp://"):
+                list(executor.map(abs, [1], label="t"))
