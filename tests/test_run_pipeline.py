@@ -84,8 +84,9 @@ def test_ctrl_c_in_the_measurement_then_reruns(tmp_path):
     assert (reports[0] / "tables.txt").read_text() == (reports[1] / "tables.txt").read_text()
     numbers = [json.loads((r / "summary.json").read_text()) for r in reports]
     made = ("created", "results_store")
-    assert [{k: v for k, v in n.items() if k not in made} for n in numbers] == [
-        {k: v for k, v in numbers[1].items() if k not in made}] * 2
+    differ = {k: (numbers[0].get(k), numbers[1].get(k)) for k in {*numbers[0], *numbers[1]} - set(made)
+              if numbers[0].get(k) != numbers[1].get(k)}
+    assert not differ, differ
 
 
 def test_only_and_until_select_steps(tmp_path, capsys):
