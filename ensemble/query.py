@@ -194,6 +194,8 @@ def select(ds: xr.Dataset, var=None, *, sim=None, nu=None) -> xr.Dataset:
     sim, nu = parse_sims(sim_text), parse_range(nu_text)
     keep = [*names, "complete"] if "complete" in ds.data_vars and "complete" not in names else names
     out = _select_sim(ds[keep], sim, sim_text)[names]
+    if nu_text is not None and not any(dim in out.dims for dim in ("nu", "nu_")):
+        raise ValueError(f"--nu {nu_text}: none of the variables {names} has thresholds (dim nu)")
     for dim in ("nu", "nu_"):
         out = _select_nu(out, dim, nu, nu_text)
     return out.load()

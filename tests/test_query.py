@@ -177,6 +177,12 @@ def test_hostile_selections_are_named(built, option, text, message):
     assert str(err.value) == message
 
 
+def test_a_threshold_for_variables_without_thresholds_is_refused(built):
+    _, results = built
+    with pytest.raises(ValueError, match=r"^--nu 9: none of the variables \['D'\] has thresholds \(dim nu\)$"):
+        query.select(query.open_part(results, GROUP, "sims"), "D", nu="9")
+
+
 def test_nearest_threshold_within_half_a_bin(built):
     _, results = built
     ds = query.open_part(results, GROUP, "inference")
