@@ -18,6 +18,8 @@ separate package.
 
 from __future__ import annotations
 
+import inspect
+
 import warnings
 from importlib.metadata import entry_points
 from pathlib import Path
@@ -261,6 +263,14 @@ def get_source(name: str, **config) -> Source:
     sources = available_sources()
     if name not in sources:
         raise KeyError(f"unknown source {name!r}; available: {sorted(sources)}")
+    params = inspect.signature(sources[name]).parameters
+    required = [p for p, v in params.items() if v.default is inspect.Parameter.empty
+                and v.kind in (v.KEYWORD_ONLY, v.POSITIONAL_OR_KEYWORD) and p not in config]
+    unknown = [k for k in config if k not in params] if not any(v.kind == v.VAR_KEYWORD for v in params.values()) else []
+    if required or unknown:
+        said = [f"missing {', '.join(required)} (required)"] * bool(required) + [
+            f"unknown {', '.join(unknown)}"] * bool(unknown)
+        raise ValueError(f"source {name!r}: {'; '.join(said)} (its options: {sorted(params)})")
     try:
         return sources[name](**config)
     except TypeError as exc:

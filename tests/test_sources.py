@@ -53,8 +53,10 @@ def test_builtins_are_registered():
     assert sources.get_source("nilc").pipeline == "nilc"
     with pytest.raises(KeyError, match="unknown source 'nope'; available: .*smica"):
         sources.get_source("nope")
-    with pytest.raises(ValueError, match="source 'smica': bad configuration"):
+    with pytest.raises(ValueError, match=r"^source 'smica': unknown colour \(its options: \['allow_unseen', "):
         sources.get_source("smica", colour="blue")
+    with pytest.raises(ValueError, match=r"^source 'files': missing beam \(required\); unknown colour \(its options"):
+        sources.get_source("files", data_dir=".", observed="a.fits", cmb="c{k}.fits", colour="blue")
 
 
 def test_smica_simulation_is_cmb_plus_noise_prepared_like_the_data(datadir):
