@@ -169,7 +169,7 @@ def noise_store(path, maps) -> MapStore:
     if hasattr(maps, "path") and noise.path.resolve() == Path(maps.path).resolve():
         raise ValueError(f"noise store {path}: is the store of the maps themselves; give the store of their "
                          "noise-only simulations")
-    if store.observed_map(noise.path) is None:
+    if noise.observed() is None:  # (one whose hash fails is named as such)
         raise ValueError(f"noise store {path}: holds no observed map (the noise of the data, e.g. the half-mission "
                          "half-difference), which the noise-only group compares with the simulations")
     return noise

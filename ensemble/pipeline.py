@@ -168,12 +168,12 @@ def _measure_observed(ensemble, spec: MeasurementSpec, results: Path, group: str
     content hash); a changed observed map is measured again, with a warning. True if it was
     measured."""
     observed = ensemble.observed()
-    part = results / group / "observed"
     if observed is None:
         return False
     maps, obs_attrs = observed
     maps = np.asarray(maps, dtype=np.float32)
     sha = digest(maps)
+    part = results / group / "observed"
     if (part / "zarr.json").exists():
         held = store.read_attrs(results, f"{group}/observed")
         if held.get("observed_sha256") == sha and store.same_attrs(held, spec.attrs()):

@@ -44,7 +44,7 @@ import numpy as np
 import xarray as xr
 import zarr
 
-from .conventions import ADDED_ATTRS, PROVENANCE_KEYS, digest, jsonable
+from .conventions import ADDED_ATTRS, PROVENANCE_KEYS, digest, first_ids, jsonable
 
 
 class StoreMismatch(ValueError):
@@ -341,38 +341,33 @@ def _trim(group: zarr.Group) -> None:
             arr.resize((keep, *arr.shape[1:]))
 
 
-def _chunk_file(folder: Path, arr: zarr.Array, index: int) -> tuple[Path, int | None]:
-    """The file of sim chunk ``index`` of ``arr`` (stored in ``folder``; the other dims in one
-    chunk) and its size in bytes if the array is stored uncompressed (else None)."""
-    key = arr.metadata.chunk_key_encoding.encode_chunk_key((index,) + (0,) * (arr.ndim - 1))
-    raw = [type(c).__name__ for c in arr.metadata.codecs] == ["BytesCodec"]
-    return folder / key, int(np.prod(arr.chunks)) * arr.dtype.itemsize if raw else None
-
-
 def lost_chunks(folder: Path, node: zarr.Group, complete: np.ndarray, chunk: int) -> dict[int, list[str]]:
     """The sim chunks marked complete (any sim of them) whose file is missing or of another
     size in some array of the table ``node`` (in ``folder``), with those arrays' names: a
-    chunk file deleted, or a copy of the store taken while it was written."""
+    chunk file deleted, or a copy of the store taken while it was written. The other dims are
+    in one chunk; the size is known for an array stored uncompressed."""
     lost: dict[int, list[str]] = {}
-    arrays = [a for a in _sim_arrays(node) if a.basename not in ("sim", "complete")]
-    for index in np.unique(np.flatnonzero(complete) // chunk):
-        for arr in arrays:
-            file, size = _chunk_file(folder / arr.basename, arr, int(index))
+    indices = np.unique(np.flatnonzero(complete) // chunk)
+    for arr in (a for a in _sim_arrays(node) if a.basename not in ("sim", "complete")):
+        raw = [type(c).__name__ for c in arr.metadata.codecs] == ["BytesCodec"]
+        size = int(np.prod(arr.chunks)) * arr.dtype.itemsize if raw else None
+        tail = (0,) * (arr.ndim - 1)
+        for index in indices:
+            file = folder / arr.basename / arr.metadata.chunk_key_encoding.encode_chunk_key((int(index), *tail))
             try:
                 bad = size is not None and file.stat().st_size != size
             except FileNotFoundError:
                 bad = True
             if bad:
                 lost.setdefault(int(index), []).append(arr.basename)
-    return lost
+    return dict(sorted(lost.items()))
 
 
 def describe_lost(lost: dict[int, list[str]], sims: np.ndarray, chunk: int) -> str:
     """``N sims (ids …; arrays …)`` of the chunks ``lost`` (:func:`lost_chunks`)."""
     ids = np.concatenate([sims[i * chunk:(i + 1) * chunk] for i in sorted(lost)])
     names = sorted({name for names in lost.values() for name in names})
-    shown = ", ".join(map(str, ids[:8].tolist())) + (", …" if ids.size > 8 else "")
-    return f"{ids.size} sims (ids {shown}; arrays {', '.join(names)})"
+    return f"{ids.size} sims (ids {first_ids(ids)}; arrays {', '.join(names)})"
 
 
 def check_lost(folder: Path, node: zarr.Group, sims: np.ndarray, complete: np.ndarray, chunk: int,
@@ -427,7 +422,6 @@ class Table:
     def check_lost(self, advice: str) -> None:
         """:func:`check_lost` of this table."""
         check_lost(self._folder, self._node, self.sims, self.complete, self.chunk, advice)
-
 
     def pending(self) -> list[tuple[int, int]]:
         return pending_chunks(self.complete, self.chunk)

@@ -366,7 +366,7 @@ def test_lost_or_truncated_chunk_files_are_refused_by_readers_and_rewritten_by_a
     assert cli.main(["simulate", str(config), "--quiet"]) == 0
     (maps / "maps" / "c" / "3" / "0" / "0").unlink()  # sims 24-31
     assert cli.main(["measure", str(config), "--quiet"]) == 2
-    assert (f"error: store {maps}: the files of 8 sims (ids 24, 25, 26, 27, 28, 29, 30, 31; arrays maps) are "
+    assert (f"error: store {maps}: the files of 8 sims (ids [24, 25, 26, 27, 28, 29, 30, 31]; arrays maps) are "
             "missing or truncated; rerun the command that built the store") in capsys.readouterr().err
     assert cli.main(["simulate", str(config), "--quiet"]) == 0
     assert "writing them again" in capsys.readouterr().err
@@ -375,8 +375,8 @@ def test_lost_or_truncated_chunk_files_are_refused_by_readers_and_rewritten_by_a
     alpha = results / "cut" / "sims" / "alpha" / "c" / "5" / "0"
     alpha.write_bytes(alpha.read_bytes()[:40])  # sims 40-47
     assert cli.main(["infer", str(config), "--quiet"]) == 2
-    assert ("the files of 16 sims (ids 8, 9, 10, 11, 12, 13, 14, 15, …; arrays D, alpha) are missing or truncated; "
-            "rerun `ensemble measure`") in capsys.readouterr().err
+    assert ("the files of 16 sims (ids [8, 9, 10, 11, 12, 13, 14, 15, 40, 41], …; arrays D, alpha) are missing or "
+            "truncated; rerun `ensemble measure`") in capsys.readouterr().err
     assert cli.main(["measure", str(config)]) == 0
     assert "measure cut: 16/16 sims" in capsys.readouterr().err
     assert_complete_and_equal(tmp_path, reference)
