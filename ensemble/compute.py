@@ -12,6 +12,7 @@ import concurrent.futures
 import importlib
 import logging
 import os
+import threading
 import time
 from contextlib import contextmanager
 from typing import Callable, Iterable, Iterator, Sequence
@@ -33,14 +34,18 @@ class Executor:
     num_threads: threads of the pool (default: all cores); progress: report on stderr;
     worker_memory, worker_threads: bytes and tasks at once of one worker process of a cluster
     whose workers start later (checked by :func:`check_memory`); start: called once, before
-    the first task or shared object is sent (it submits the jobs)."""
+    the first task or shared object is sent (it submits the jobs); address: of a scheduler
+    whose workers the user starts, so that a step stops (instead of waiting) when it has had no
+    running worker for :data:`WORKER_WAIT` s."""
 
     def __init__(self, client=None, num_threads: int | None = None, progress: bool = True, *,
-                 worker_memory: int | None = None, worker_threads: int = 1, start: Callable[[], None] | None = None):
+                 worker_memory: int | None = None, worker_threads: int = 1, start: Callable[[], None] | None = None,
+                 address: str | None = None):
         self.client = client
         self.num_threads = num_threads or os.cpu_count() or 1
         self.progress = progress
         self.worker_memory, self.worker_threads, self._start = worker_memory, worker_threads, start
+        self.address = address
 
     def _started(self) -> None:
         if self._start is not None:
@@ -83,6 +88,7 @@ class Executor:
 
             futures = {self.client.submit(fn, item, *args, pure=False): w for item, w in zip(items, weights)}
             finished = as_completed(futures)
+        watch = _WorkerWatch(self.client, self.address, list(futures)) if self.address else None
         try:
             for future in finished:
                 result = future.result()
@@ -91,10 +97,16 @@ class Executor:
         except BaseException as exc:
             bar.close()
             self._stop(futures, pool if self.client is None else None)
+            if watch is not None and watch.reason:
+                raise RuntimeError(f"{label}: {watch.reason}; {bar.done} of {bar.total} {bar.unit} done; rerun to "
+                                   "resume") from None
             if type(exc).__name__ == "KilledWorker":  # (distributed's: the workers running a task died)
                 raise RuntimeError(f"{label}: the workers that ran a task died ({exc.args[0] if exc.args else exc}); "
                                    "too little memory per worker? (see the workers' logs); rerun to resume") from None
             raise
+        finally:
+            if watch is not None:
+                watch.stop()
         if self.client is None:
             pool.shutdown()
 
@@ -190,13 +202,14 @@ def scheduler(kind: str = "threads", *, num_threads: int | None = None, n_worker
                 yield executor
         else:
             with Client(kind) as client:
-                yield Executor(client, progress=progress, start=lambda: _wait_for_workers(client, kind))
+                yield Executor(client, progress=progress, start=lambda: _wait_for_workers(client, kind), address=kind)
     finally:
         logger.setLevel(level)
 
 
 WORKER_WAIT = 60.0
-"""Seconds a run on a scheduler's address waits for its first worker."""
+"""Seconds a run on a scheduler's address waits for its first worker, and for a running one
+once its workers have died, left or are paused."""
 
 
 def _wait_for_workers(client, address: str) -> None:
@@ -207,6 +220,39 @@ def _wait_for_workers(client, address: str) -> None:
     except TimeoutError:
         raise RuntimeError(f"scheduler {address}: no worker connected in {WORKER_WAIT:g} s; start workers "
                            f"(`dask worker {address}`)") from None
+
+
+class _WorkerWatch:
+    """Cancels ``futures`` once the scheduler at ``address`` has had no running worker (all
+    died, left or are paused) for :data:`WORKER_WAIT` s, and says so in ``reason``; polls the
+    scheduler once a second from a thread of its own until stopped."""
+
+    def __init__(self, client, address: str, futures: list):
+        self.client, self.address, self.futures = client, address, futures
+        self.reason: str | None = None
+        self._stopped = threading.Event()
+        threading.Thread(target=self._watch, name="ensemble-worker-watch", daemon=True).start()
+
+    def _running(self) -> int:
+        return sum(w.get("status") == "running" for w in self.client.scheduler_info()["workers"].values())
+
+    def _watch(self) -> None:
+        seen = time.monotonic()
+        while not self._stopped.wait(1.0):
+            try:
+                if self._running():
+                    seen = time.monotonic()
+                    continue
+            except Exception:  # noqa: BLE001 - the scheduler gone: the step gets distributed's own error
+                return
+            if time.monotonic() - seen >= WORKER_WAIT:
+                self.reason = (f"scheduler {self.address} has had no running worker for {WORKER_WAIT:g} s (its "
+                               f"workers died, left or are paused); start workers (`dask worker {self.address}`)")
+                self.client.cancel(self.futures)
+                return
+
+    def stop(self) -> None:
+        self._stopped.set()
 
 
 @contextmanager

@@ -1,6 +1,7 @@
 """Schedulers, run configurations and the simulate / measure commands."""
 
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -119,3 +120,30 @@ def test_a_scheduler_without_workers_is_one_line_not_a_wait(monkeypatch):
             with pytest.raises(RuntimeError, match=rf"^scheduler {cluster.scheduler_address}: no worker connected in "
                                                    r"1 s; start workers \(`dask worker tcp://"):
                 list(executor.map(abs, [1], label="t"))
+
+
+@pytest.mark.parametrize("how", ["leave", "pause"])
+def test_a_step_whose_workers_all_leave_or_pause_stops_saying_so(monkeypatch, how):
+    """Workers the user started that die (here: leave) or are paused mid-step: the step stops
+    after WORKER_WAIT s with one line, instead of waiting for ever."""
+    from distributed import LocalCluster
+    from distributed.core import Status
+
+    monkeypatch.setattr(compute, "WORKER_WAIT", 1.0)
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None, protocol="tcp",
+                      host="127.0.0.1", memory_limit=0) as cluster:  # (no memory monitor to unpause it)
+        with compute.scheduler(cluster.scheduler_address, progress=False) as executor:
+            results = executor.map(time.sleep, [0.2] * 40, label="measure g")
+            next(results)
+            if how == "leave":
+                cluster.scale(0)
+            else:
+                worker = next(iter(cluster.workers.values()))
+                worker.loop.add_callback(setattr, worker, "status", Status.paused)
+            start = time.monotonic()
+            with pytest.raises(RuntimeError, match=rf"^measure g: scheduler {cluster.scheduler_address} has had no "
+                                                   r"running worker for 1 s \(its workers died, left or are paused\); "
+                                                   r"start workers \(`dask worker tcp://.*`\); \d+ of 40 sims done; "
+                                                   "rerun to resume$"):
+                list(results)
+            assert time.monotonic() - start < 10
