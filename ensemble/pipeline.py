@@ -33,7 +33,7 @@ from . import atomic, store
 from .compute import Executor, Interrupted, check_memory, ingest_task_bytes, task_bytes
 from .measurement import MAX_MAPS, MeasurementSpec, measure_batch
 from .conventions import PROVENANCE_KEYS, check_group_name, default_lmax, digest, first_ids, jsonable
-from .provenance import provenance_attrs
+from .provenance import config_hash, provenance_attrs
 
 
 class IngestWarning(UserWarning):
@@ -480,7 +480,15 @@ def ingest(ensembles: dict, stores: dict, sims=None, *, skip_bad_files: bool = F
     with ExitStack() as locks:
         for kind, path in stores.items():
             locks.enter_context(store.writing(path, kind="map"))
-            reports[kind], targets[kind] = _open_ingested(kind, Path(path), ensembles[kind], sims, config)
+            try:
+                reports[kind], targets[kind] = _open_ingested(kind, Path(path), ensembles[kind], sims, config)
+            except FileNotFoundError as exc:  # the source's files are gone: nothing to do if nothing is lacking
+                if not _complete_as_made(Path(path), sims, config):
+                    raise
+                warnings.warn(f"map store {path}: {exc}; the store holds every sim asked for, made with this "
+                              "config: nothing to ingest (without the files, their changes cannot be seen)",
+                              IngestWarning, stacklevel=2)
+                reports[kind], targets[kind] = StoreReport(kind, Path(path)), {}
         held = {k: store.observed_map(p) for k, p in stores.items()}
         shared = executor.share(ensembles)
         kinds = [k for k, observed in held.items() if observed is None or  # lacking, or its file changed since
@@ -584,6 +592,19 @@ def _open_ingested(kind: str, path: Path, ensemble, sims, config: dict | None) -
     if stats or unrecorded:
         store.set_attrs(path, {"inputs": {**recorded, **stats}})
     return StoreReport(kind, path, unavailable=unavailable.tolist()), todo
+
+
+def _complete_as_made(path: Path, sims, config: dict | None) -> bool:
+    """True if the map store ``path`` was made with the config ``config`` (its recorded hash)
+    and holds, complete and with no chunk lost, its observed map and every sim (of ``sims``,
+    or all it lists)."""
+    if config is None or not (path / "zarr.json").exists():
+        return False
+    table = store.Table(path, None)
+    wanted = table.sims if sims is None else store.sim_ids(sims)
+    return (store.read_attrs(path).get("config_hash") == config_hash(config) and table.sims.size > 0
+            and bool(table.complete.all()) and bool(np.isin(wanted, table.sims).all()) and not table.lost()
+            and store.observed_map(path) is not None)
 
 
 def _warn_notes(notes, warned: set) -> None:

@@ -245,6 +245,35 @@ def test_an_observed_file_changed_since_the_store_was_made_is_refused(tmp_path, 
     assert f"its observed map is not the one {observed} gives now" in err and len(err.strip().splitlines()) == 1
 
 
+def test_a_complete_store_needs_no_files_but_an_incomplete_or_other_one_does(tmp_path, datadir, capsys):
+    """Raw files removed (or moved) after ingest: a rerun of the config that made the stores,
+    which hold every sim, has nothing to do and says why; one that lacks a sim, or of another
+    preparation, still needs the files and names what is missing."""
+    data = tmp_path / "data"
+    shutil.copytree(datadir, data)
+    stores = {"cmb+noise": tmp_path / "maps.zarr", "noise": tmp_path / "noise.zarr"}
+    cfg = write_config(tmp_path / "a.yaml", run_config(data, stores))
+    assert cli.main(["ingest", cfg, "--quiet"]) == 0
+    before = {k: open_maps(p).maps.values for k, p in stores.items()}
+    shutil.rmtree(data)
+    capsys.readouterr()
+    assert cli.main(["ingest", cfg, "--quiet"]) == 0
+    out = capsys.readouterr()
+    assert f"(cmb+noise): {len(PAIRS)} sims, prepared 0 now" in out.out and "(noise): 13 sims, prepared 0 now" in out.out
+    assert out.err.count("the store holds every sim asked for, made with this config: nothing to ingest") == 2
+    assert f"{data}: no smica map matching" in out.err
+    for kind, path in stores.items():
+        np.testing.assert_array_equal(open_maps(path).maps.values, before[kind])
+    other = run_config(data, stores)
+    other["ingest"]["preparation"]["fwhm_out_arcmin"] = 90.0
+    assert cli.main(["ingest", write_config(tmp_path / "b.yaml", other), "--quiet"]) == 2
+    assert capsys.readouterr().err.strip() == f"ensemble ingest: error: {data}: no smica map matching " \
+                                              "COM_CMB_IQU-smica_*_R3.0*_full.fits"
+    store.unmark(stores["noise"], None, [PAIRS[0]])
+    assert cli.main(["ingest", cfg, "--quiet"]) == 2
+    assert f"{data}: no smica map matching" in capsys.readouterr().err
+
+
 def test_a_sim_whose_file_changed_is_prepared_again(tmp_path, datadir, capsys):
     """A sim file rewritten after its sim was prepared (a header fixed as a note advised, a
     file replaced) is prepared again by the next ingest, equal to a fresh ingest of the files,
