@@ -278,6 +278,7 @@ def write_report(results, group: str | None, out, *, spectra: xr.Dataset | None 
     out = Path(out)
     store.check_outside_stores(out, "report folder")
     (out / "report.html").unlink(missing_ok=True)  # written last: a report cut short is not current
+    earlier = _listed(out)
     figures = {**_figures(result, sims, alpha_nu), **_sky_maps(observed)}
     noise = None
     if noise_group is not None:
@@ -287,15 +288,34 @@ def write_report(results, group: str | None, out, *, spectra: xr.Dataset | None 
     if footprint is not None:
         title = f"mask {footprint.name}: f_sky = {footprint.fsky:.3f}"
         figures["mask"] = plots.sky_figure({title: footprint.mask.astype(np.float64)}, ncol=1)
-    written = [plots.save(ax, out / f"{name}.png") for name, ax in figures.items()]
+    pictures = [plots.save(ax, out / f"{name}.png") for name, ax in figures.items()]
     numbers = summary(result, spectra, noise)
     inputs = {"inference": dict(result.attrs),
               **({"noise-only inference": dict(noise.attrs)} if noise is not None else {}),
               **{label: store.open_dataset(path).attrs for label, path in (stores or {}).items()}}
     texts = {"summary.json": json.dumps(numbers, indent=1) + "\n", "summary.txt": _summary_text(numbers),
-             "tables.txt": tables(result), **({"config.yaml": config_text} if config_text else {}),
-             "report.html": html_page(f"{results}/{group}", numbers, result, written, config_text, inputs, notes)}
-    return [*written, *(atomic.write_text(out / name, text) for name, text in texts.items())]
+             "tables.txt": tables(result), **({"config.yaml": config_text} if config_text else {})}
+    written = pictures + [atomic.write_text(out / name, text) for name, text in texts.items()]
+    names = [p.name for p in written] + ["report.html"]
+    atomic.write_text(out / FILES, "".join(f"{name}\n" for name in names))
+    for name in earlier - set(names):  # an earlier report's files this one has not (a figure, the config)
+        (out / name).unlink(missing_ok=True)
+    page = html_page(f"{results}/{group}", numbers, result, pictures, config_text, inputs, notes)
+    return [*written, atomic.write_text(out / "report.html", page)]
+
+
+FILES = "report-files.txt"
+"""The list of the files of the report in its folder, so that the next report removes those it
+does not write again."""
+
+
+def _listed(out: Path) -> set[str]:
+    """The names :data:`FILES` lists in ``out`` (none: empty), plain file names only."""
+    try:
+        lines = (out / FILES).read_text().splitlines()
+    except (FileNotFoundError, NotADirectoryError, UnicodeDecodeError):
+        return set()
+    return {name for name in lines if name and name == Path(name).name and name not in (".", "..")}
 
 
 def is_current(results, group: str, out, *, spectra: xr.Dataset | None = None, noise_group: str | None = None,

@@ -12,7 +12,7 @@ from tests.test_query import GROUP, NSIDE, NSIM, build_store
 
 PNG = b"\x89PNG\r\n\x1a\n"
 FIGURES = ("alpha", "alpha_correlation", "alpha_distribution", "trace", "D", "f_map", "spectra")
-TEXTS = ("summary.json", "summary.txt", "tables.txt", "report.html")
+TEXTS = ("summary.json", "summary.txt", "tables.txt", "report.html", "report-files.txt")
 SPECTRA_SIMS = 30
 
 
@@ -92,11 +92,19 @@ def test_spectra_of_t_maps_remove_the_spin_0_beam_and_say_tt(tmp_path, monkeypat
 
 
 def test_report_of_a_store_without_maps_or_config(reported, tmp_path, capsys):
-    _, results, _ = reported
+    """Into the folder of a report of the config: the files it does not write again (its
+    spectra, mask and config) are removed, a file of the user's is kept."""
+    import shutil
+
+    _, results, full = reported
     out = tmp_path / "bare"
+    shutil.copytree(full, out)
+    (out / "notes.txt").write_text("mine")
+    assert {"spectra.png", "mask.png", "config.yaml"} <= {p.name for p in out.iterdir()}
     assert cli.main(["report", str(results), "--out", str(out), "--quiet"]) == 0
-    expect = [f"{n}.png" for n in FIGURES if n != "spectra"] + list(TEXTS)
+    expect = [f"{n}.png" for n in FIGURES if n != "spectra"] + list(TEXTS) + ["notes.txt"]
     assert sorted(p.name for p in out.iterdir()) == sorted(expect)
+    assert sorted((out / "report-files.txt").read_text().split()) == sorted(set(expect) - {"notes.txt", report.FILES})
     assert "spectra" not in json.loads((out / "summary.json").read_text())
     code = cli.main(["report", str(results), "--out", str(out), "--maps", str(results.parent / "maps.zarr"),
                      "--galactic-cut", "20", "--quiet"])
