@@ -251,6 +251,6 @@ def to_json(obj: xr.DataArray | xr.Dataset, indent: int | None = 1) -> str:
     the order of dims, coords the labels of each dim); for a Dataset ``{name: that, …}`` (a
     Dataset's ``note`` in the attrs of its variables with a ``sim`` dim)."""
     if isinstance(obj, xr.DataArray):
-        return json.dumps(_record(obj), indent=indent)
+        return json.dumps(_record(obj), indent=indent, allow_nan=False)
     note = obj.attrs.get("note")
-    return json.dumps({str(n): _record(obj[n], note) for n in obj.data_vars}, indent=indent)
+    return json.dumps({str(n): _record(obj[n], note) for n in obj.data_vars}, indent=indent, allow_nan=False)

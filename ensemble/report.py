@@ -293,7 +293,7 @@ def write_report(results, group: str | None, out, *, spectra: xr.Dataset | None 
     inputs = {"inference": dict(result.attrs),
               **({"noise-only inference": dict(noise.attrs)} if noise is not None else {}),
               **{label: store.open_dataset(path).attrs for label, path in (stores or {}).items()}}
-    texts = {"summary.json": json.dumps(numbers, indent=1) + "\n", "summary.txt": _summary_text(numbers),
+    texts = {"summary.json": json.dumps(numbers, indent=1, allow_nan=False) + "\n", "summary.txt": _summary_text(numbers),
              "tables.txt": tables(result), **({"config.yaml": config_text} if config_text else {})}
     written = pictures + [atomic.write_text(out / name, text) for name, text in texts.items()]
     names = [p.name for p in written] + ["report.html"]

@@ -62,8 +62,8 @@ def test_command_writes_results_figures_and_summary(tmp_path):
     assert cli.main(["sensitivity", "--nside", "32", "--nsims", "20", "--thresholds", "11", "--gamma", "inf", "1",
                      "--out", str(out), "--quiet"]) == 0
     stored = xr.open_zarr(out / "sensitivity.zarr", consolidated=False)
-    summary = json.loads((out / "summary.json").read_text())
-    assert [r["gamma"] for r in summary["rows"]] == [float("inf"), 1.0]
+    summary = json.loads((out / "summary.json").read_text(), parse_constant=lambda c: pytest.fail(f"not JSON: {c}"))
+    assert [r["gamma"] for r in summary["rows"]] == [None, 1.0]  # (standard JSON: γ = ∞ is null)
     np.testing.assert_array_equal([r["D_p"] for r in summary["rows"]], stored.D.sel(result="p").values)
     for name in ("sensitivity_alpha", "sensitivity_D", "sensitivity_spectra"):
         assert (out / f"{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
