@@ -112,11 +112,9 @@ def _config_command(args) -> int:
     if args.action == "show":
         sys.stdout.write(dump_config(cfg))
     else:
-        from .runs import footprint, generated
+        from .runs import check
 
-        generated(cfg, [])  # the generators' own parameters, checked as they are built
-        if cfg.measure is not None and (cfg.simulate is not None or cfg.measure.source == "stream"):
-            footprint(cfg.measure.mask, cfg.generator.nside)  # a mask file read at the maps' Nside
+        check(cfg)
         print(f"config {args.config}: valid")
     return 0
 
@@ -334,7 +332,7 @@ def _add_infer_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--group", help="result group (default: the config's, or the store's only group)")
     parser.add_argument("--estimator", choices=("add-one", "exact"), help="p-value estimator (overrides the config)")
     parser.add_argument("--limits", choices=("index", "quantile"), help="68%% limits (overrides the config)")
-    parser.add_argument("--nu-range", type=float, nargs=2, metavar=("LOW", "HIGH"),
+    parser.add_argument("--nu-range", type=_number(), nargs=2, metavar=("LOW", "HIGH"),
                         help="thresholds combined into one p-value (overrides the config)")
     parser.add_argument("--quiet", action="store_true", help="print nothing on success")
 

@@ -166,6 +166,18 @@ def resolved_path(cfg: RunConfig) -> Path:
     return Path(first).with_name(f"{Path(first).stem}.config.yaml")
 
 
+def check(cfg: RunConfig) -> None:
+    """ValueError for what a run of ``cfg`` would refuse before its first step, found without
+    running it: nothing to run, no map store to measure, a generator's own parameters (built
+    here), a mask file (read at the maps' Nside when it is known)."""
+    resolved_path(cfg)
+    if cfg.measure is not None:
+        measured_store(cfg)
+    generated(cfg, [])
+    if cfg.measure is not None and (cfg.simulate is not None or cfg.measure.source == "stream"):
+        footprint(cfg.measure.mask, cfg.generator.nside)
+
+
 def spectra_maps(cfg: RunConfig) -> Path | None:
     """The map store of the EE spectra: ``report.maps``, else the measured store (None when streamed)."""
     return cfg.report.maps or measured_store(cfg)
@@ -223,8 +235,8 @@ def _result_tasks(cfg: RunConfig, executor) -> list:
     m, rep, out = cfg.measure, cfg.report, []
     lacking = [name for name in pipeline.INFERRED if m.statistics is not None and name not in m.statistics]
     if lacking:
-        raise ValueError(f"measure.statistics {m.statistics}: a run infers from {' and '.join(pipeline.INFERRED)}, "
-                         f"not {lacking}: add them, or run `ensemble measure` alone")
+        raise ValueError(f"measure.statistics {m.statistics}: a run infers from {' and '.join(pipeline.INFERRED)}; "
+                         f"add {' and '.join(lacking)}, or run `ensemble measure` alone")
     ensembles = {m.group: lambda: measured_ensemble(cfg)}
     if m.noise_store is not None:
         ensembles[m.noise_group] = lambda: noise_store(m.noise_store, measured_ensemble(cfg))

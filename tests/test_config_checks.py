@@ -191,8 +191,8 @@ def test_a_run_without_alpha_or_d_is_refused_before_any_step(tmp_path, monkeypat
     path.write_text(yaml.safe_dump(data))
     assert cli.main(["run", str(path), "--quiet"]) == 2
     assert capsys.readouterr().err.splitlines() == [
-        "ensemble run: error: measure.statistics ['V0', 'V1']: a run infers from alpha and D, not ['alpha', 'D']: "
-        "add them, or run `ensemble measure` alone"]
+        "ensemble run: error: measure.statistics ['V0', 'V1']: a run infers from alpha and D; add alpha and D, or "
+        "run `ensemble measure` alone"]
     assert not (tmp_path / "maps.zarr").exists()
     assert cli.main(["simulate", str(path), "--quiet"]) == 0 and cli.main(["measure", str(path), "--quiet"]) == 0
     assert cli.main(["infer", str(path), "--quiet"]) == 2
@@ -261,3 +261,15 @@ def test_least_squares_weights_measure_a_cap_without_positive_weights(tmp_path, 
     assert "use method='least-squares' (config: measure.mask.weights: least-squares)" in capsys.readouterr().err
     sims = store.open_dataset(tmp_path / "results.zarr", "least-squares/sims")
     assert sims.attrs["d_weights"] == "least-squares" and np.isfinite(sims.D.values).all()
+
+
+@pytest.mark.parametrize("text, error", [
+    ("", "the config has no simulate, ingest or measure section: nothing to run"),
+    ("measure: {results: r.zarr}\n", "measure: source store needs measure.store (or a simulate or ingest section)"),
+])
+def test_config_check_refuses_what_a_run_refuses_at_once(tmp_path, capsys, text, error):
+    path = tmp_path / "c.yaml"
+    path.write_text(text)
+    for command in (["config", "check"], ["run"]):
+        assert cli.main([*command, str(path)]) == 2
+        assert capsys.readouterr().err.splitlines() == [f"ensemble {command[0]}: error: {error}"]

@@ -328,6 +328,9 @@ def test_remeasuring_removes_the_stale_inference_and_empty_ranges_write_nothing(
     before = store.open_dataset(folder / "results.zarr", "cut/inference").alpha_fisher_p.values
     assert cli.main(["infer", str(config), "--quiet", "--nu-range", "5", "9"]) == 2
     assert "holds no threshold" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["infer", str(config), "--quiet", "--nu-range", "nan", "1"])
+    assert "argument --nu-range: expected a number, got 'nan'" in capsys.readouterr().err
     assert store.open_dataset(folder / "results.zarr", "cut/inference").alpha_fisher_p.values == before
     grown = write_config(folder, _with(RUN, "simulate", sims={"start": 0, "stop": 104}))
     assert cli.main(["simulate", str(grown), "--quiet"]) == 0
