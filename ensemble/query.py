@@ -57,7 +57,9 @@ def resolve_group(path, group: str | None) -> str:
 
 
 def open_part(path, group: str | None = None, part: str = "inference") -> xr.Dataset:
-    """One part of a result group as a lazy Dataset; ValueError naming what exists."""
+    """One part of a result group as a lazy Dataset, in increasing sim id (sims appended out of
+    order, after a failed file was fixed, are stored after the others); ValueError naming what
+    exists."""
     if part not in PARTS:
         raise ValueError(f"part {part!r}: expected one of {PARTS}")
     group = resolve_group(path, group)
@@ -67,7 +69,10 @@ def open_part(path, group: str | None = None, part: str = "inference") -> xr.Dat
                 "observed": " (rerun `ensemble measure`: it completes a measurement that did not finish, "
                              "or says that the maps measured have no observed map)"}.get(part, "")
         raise ValueError(f"result store {path} group {group!r}: no part {part!r}{hint} (have: {have})")
-    return xr.open_zarr(path, group=f"{group}/{part}", consolidated=False)
+    ds = xr.open_zarr(path, group=f"{group}/{part}", consolidated=False)
+    if "sim" in ds.indexes and not ds.indexes["sim"].is_monotonic_increasing:
+        ds = ds.sortby("sim")
+    return ds
 
 
 def _number(piece: str, option: str, text: str, expected: str) -> float:

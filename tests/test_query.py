@@ -217,3 +217,26 @@ def test_unmeasured_sims_are_left_out_with_a_note(built, tmp_path, capsys):
         inference.infer(query.open_part(copy, GROUP, "observed"), sims)
     assert cli.main(["query", str(copy), "--part", "sims", "--var", "D"]) == 0
     assert capsys.readouterr().out.startswith(f"note: {note}")
+
+
+def test_sims_appended_out_of_order_are_read_in_id_order(tmp_path, capsys):
+    """A group grown by ranges (here 0-3, then 0-3 and 8-9, then 0-9) stores its sims in the
+    order they came: parts are read in id order, queried so, and inferred as a group measured in
+    order (bit for bit)."""
+    from ensemble import generators, masks, pipeline, statistics
+    from ensemble.ensembles import Generated
+    from ensemble.measurement import MeasurementSpec
+
+    gen = generators.GaussianSI(generators.toy_spectrum(47), 16, root_seed=3)
+    spec = MeasurementSpec(masks.Footprint.full_sky(16), statistics.Thresholds.uniform(-1, 1, 5), directions_nside=1)
+    for ids in (range(4), [0, 1, 2, 3, 8, 9], range(10)):
+        pipeline.measure(Generated(gen, ids, (gen, 99)), tmp_path / "grown.zarr", spec, chunk_size=2)
+    pipeline.measure(Generated(gen, range(10), (gen, 99)), tmp_path / "straight.zarr", spec, chunk_size=2)
+    assert zarr.open_group(tmp_path / "grown.zarr", mode="r")["default/sims/sim"][:].tolist() == \
+        [0, 1, 2, 3, 8, 9, 4, 5, 6, 7]
+    assert query.open_part(tmp_path / "grown.zarr", "default", "sims").sim.values.tolist() == list(range(10))
+    assert cli.main(["query", str(tmp_path / "grown.zarr"), "--part", "sims", "--var", "D", "--sim", "3:8"]) == 0
+    assert capsys.readouterr().out.splitlines()[1].split() == ["3", "4", "5", "6", "7"]
+    grown, straight = (pipeline.infer(tmp_path / f"{name}.zarr", "default").load() for name in ("grown", "straight"))
+    for name in ("alpha_fisher_p", "alpha_calibrated_p", "D"):
+        np.testing.assert_array_equal(grown[name].values, straight[name].values, err_msg=name)
