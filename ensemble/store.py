@@ -593,7 +593,8 @@ def observed_map(path) -> tuple[np.ndarray, dict] | None:
     if "observed" not in group:
         return None
     arr = group["observed"]
-    values, attrs = arr[...], dict(arr.attrs)
+    values = arr[...]
+    attrs = {k: v for k, v in arr.attrs.items() if not k.startswith("_")}  # (not xarray's encoding: _FillValue)
     if attrs.get("observed_sha256") != digest(values):
         return None
     return values, attrs

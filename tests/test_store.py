@@ -177,6 +177,7 @@ def test_lost_observed_map_is_rewritten_and_another_one_refused(tmp_path):
     observed.attrs.put({k: v for k, v in observed.attrs.items() if k != "observed_sha256"})  # a write cut short
     build(path, range(8), observed=(planted(), 0))
     assert store.observed_map(path) is not None and zarr.open_array(path / "observed").compressors == ()
+    assert "_FillValue" in observed.attrs and not [k for k in store.observed_map(path)[1] if k.startswith("_")]
     with pytest.raises(store.StoreMismatch, match="another observed map"):
         build(path, range(8), observed=(planted(), 1))
 
