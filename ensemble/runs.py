@@ -4,9 +4,13 @@ pipeline: generators, ensembles, measurement specs, prepared sources and the exe
 from __future__ import annotations
 
 import inspect
+import warnings
 from pathlib import Path
 
+import numpy as np
+
 from .config import GeneratorConfig, MaskConfig, MeasureConfig, RunConfig, ThresholdsConfig
+from .conventions import first_ids
 from .ensembles import Generated, MapStore, noise_store
 
 
@@ -101,7 +105,14 @@ def measured_ensemble(cfg: RunConfig):
     """The ensemble the measure section measures: a map store, or the generator streamed."""
     path, ids = measured_store(cfg), measured_ids(cfg)
     if path is not None:
-        return MapStore(path, ids)
+        ensemble = MapStore(path, ids)
+        if ids is None and cfg.simulate is not None and Path(path) == Path(cfg.simulate.store):
+            beyond = np.setdiff1d(ensemble.sims, cfg.simulate.sims.ids())
+            if beyond.size:  # (a smaller simulate range does not shrink the store)
+                warnings.warn(f"map store {path}: measuring all its {ensemble.sims.size} sims, {beyond.size} of "
+                              f"them outside simulate.sims (ids {first_ids(beyond)}); set measure.sims to measure "
+                              "fewer", UserWarning, stacklevel=2)
+        return ensemble
     if ids is None:
         raise ValueError("measure: source stream needs measure.sims (or a simulate section)")
     return generated(cfg, ids)

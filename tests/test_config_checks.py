@@ -4,6 +4,8 @@ are not increasing (or uniform keys beside explicit ones), infinite or NaN numbe
 a map chunk larger than the simulations, in the config or as ``--chunk-size``; D weights by
 least squares are allowed."""
 
+import warnings
+
 import numpy as np
 import pytest
 import yaml
@@ -273,3 +275,23 @@ def test_config_check_refuses_what_a_run_refuses_at_once(tmp_path, capsys, text,
     for command in (["config", "check"], ["run"]):
         assert cli.main([*command, str(path)]) == 2
         assert capsys.readouterr().err.splitlines() == [f"ensemble {command[0]}: error: {error}"]
+
+
+def test_a_simulate_range_smaller_than_its_store_is_warned_of(tmp_path, monkeypatch):
+    """A stored measurement takes every sim of the store: lowering simulate.sims after the store
+    was made does not shrink it, and is said; measure.sims chooses fewer."""
+    from ensemble import runs
+
+    monkeypatch.chdir(tmp_path)
+    path = tmp_path / "run.yaml"
+    path.write_text(yaml.safe_dump(RUN))
+    assert cli.main(["simulate", str(path), "--quiet"]) == 0
+    smaller = load(tmp_path, "simulate", sims={"start": 0, "stop": 20})
+    with pytest.warns(UserWarning, match=r"^map store maps.zarr: measuring all its 24 sims, 4 of them outside "
+                                         r"simulate.sims \(ids \[20, 21, 22, 23\]\); set measure.sims to measure fewer$"):
+        assert runs.measured_ensemble(smaller).sims.size == 24
+    chosen = load(tmp_path, None, simulate={**RUN["simulate"], "sims": {"start": 0, "stop": 20}},
+                  measure={**RUN["measure"], "sims": {"start": 0, "stop": 20}})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert runs.measured_ensemble(chosen).sims.size == 20
