@@ -299,7 +299,8 @@ def write_report(results, group: str | None, out, *, spectra: xr.Dataset | None 
     names = [p.name for p in written] + ["report.html"]
     atomic.write_text(out / FILES, "".join(f"{name}\n" for name in names))
     for name in earlier - set(names):  # an earlier report's files this one has not (a figure, the config)
-        (out / name).unlink(missing_ok=True)
+        if (out / name).is_file() or (out / name).is_symlink():
+            (out / name).unlink()
     page = html_page(f"{results}/{group}", numbers, result, pictures, config_text, inputs, notes)
     return [*written, atomic.write_text(out / "report.html", page)]
 

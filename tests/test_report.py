@@ -100,11 +100,15 @@ def test_report_of_a_store_without_maps_or_config(reported, tmp_path, capsys):
     out = tmp_path / "bare"
     shutil.copytree(full, out)
     (out / "notes.txt").write_text("mine")
+    (out / "mine").mkdir()
+    with open(out / report.FILES, "a") as listed:  # names that are not an earlier report's files
+        listed.write("mine\n../run.yaml\n/etc/hostname\n..\n")
+    (tmp_path / "run.yaml").write_text("kept")
     assert {"spectra.png", "mask.png", "config.yaml"} <= {p.name for p in out.iterdir()}
     assert cli.main(["report", str(results), "--out", str(out), "--quiet"]) == 0
-    expect = [f"{n}.png" for n in FIGURES if n != "spectra"] + list(TEXTS) + ["notes.txt"]
-    assert sorted(p.name for p in out.iterdir()) == sorted(expect)
-    assert sorted((out / "report-files.txt").read_text().split()) == sorted(set(expect) - {"notes.txt", report.FILES})
+    expect = [f"{n}.png" for n in FIGURES if n != "spectra"] + list(TEXTS) + ["notes.txt", "mine"]
+    assert sorted(p.name for p in out.iterdir()) == sorted(expect) and (tmp_path / "run.yaml").exists()
+    assert sorted((out / report.FILES).read_text().split()) == sorted(set(expect) - {"notes.txt", "mine", report.FILES})
     assert "spectra" not in json.loads((out / "summary.json").read_text())
     code = cli.main(["report", str(results), "--out", str(out), "--maps", str(results.parent / "maps.zarr"),
                      "--galactic-cut", "20", "--quiet"])
