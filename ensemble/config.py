@@ -33,6 +33,10 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
+FIXED_SPECTRA = {"lcdm": "planck2018"}
+"""Generator kinds whose spectrum is fixed: ``{kind: spectrum}``."""
+
+
 class GeneratorConfig(_Model):
     """A seeded map generator: ``kind`` names an entry of the ``ensemble.generators`` entry
     points (``ensemble generators`` lists them); ``params`` are that generator's own keyword
@@ -47,6 +51,19 @@ class GeneratorConfig(_Model):
     spectrum: Literal["toy", "planck2018"] = "toy"
     units: str | None = Field(None, description="map units; default from the spectrum")
     params: dict = Field(default_factory=dict)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _fixed_spectrum(cls, data):
+        """A kind of :data:`FIXED_SPECTRA` takes its spectrum (another is refused), so that an
+        observed map of another kind drawn beside it (:class:`ObservedConfig`) has it too."""
+        fixed = FIXED_SPECTRA.get(data.get("kind")) if isinstance(data, dict) else None
+        if fixed is None:
+            return data
+        if data.get("spectrum", fixed) != fixed:
+            raise ValueError(f"generator kind {data['kind']!r} draws the {fixed} spectrum: spectrum "
+                             f"{data['spectrum']!r} is not it (leave spectrum unset)")
+        return {**data, "spectrum": fixed}
 
     @model_validator(mode="after")
     def _check(self):

@@ -295,3 +295,19 @@ def test_a_simulate_range_smaller_than_its_store_is_warned_of(tmp_path, monkeypa
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert runs.measured_ensemble(chosen).sims.size == 20
+
+
+def test_an_observed_map_beside_lcdm_sims_has_their_spectrum(tmp_path):
+    """kind lcdm draws the Planck 2018 spectrum: an observed map of another kind (planted) drawn
+    beside it takes that spectrum, not the toy default; another spectrum for lcdm is refused."""
+    from ensemble import runs
+
+    generator = {"kind": "lcdm", "nside": 16, "fwhm_arcmin": 120.0, "root_seed": 7}
+    cfg = load(tmp_path, None, generator=generator)
+    assert cfg.generator.spectrum == "planck2018"
+    sims, observed = runs.generator(cfg.generator), runs.generator(cfg.simulate.observed.generator(cfg.generator))
+    assert observed.attrs()["generator"] == "PlantedAnisotropy"
+    assert observed.attrs()["model_cl_sha256"] == sims.attrs()["model_cl_sha256"]
+    with pytest.raises(ValueError, match=r"generator kind 'lcdm' draws the planck2018 spectrum: spectrum "
+                                                 r"'toy' is not it \(leave spectrum unset\)"):
+        load(tmp_path, None, generator={**generator, "spectrum": "toy"})
