@@ -7,7 +7,8 @@ combined over thresholds, the one marked ``beta`` fitted.
 
 p-values
     By the statistic's tail: ``"lower"`` (α, tr W1 at each ν), probability of a simulation
-    lower than the data; ``"upper"`` (D), higher than the data.
+    lower than the data; ``"upper"`` (D), higher than the data; ``"two-sided"`` (V0, V1, V2:
+    a deficit or an excess), min(1, 2 min(lower, upper)).
     ``"add-one"`` (default): (k + 1)/(N + 1), k = #{sims at least as extreme, ties included};
     never 0. ``"exact"``: k/N with k = #{sims strictly more extreme} (the paper's wording).
 Limits
@@ -86,13 +87,24 @@ def _p_lower(observed: np.ndarray, sims: np.ndarray, estimator: str) -> np.ndarr
     return np.where(np.isnan(observed), np.nan, p)
 
 
+SIGN = {"lower": 1.0, "upper": -1.0}
+"""The sign that makes a one-sided tail a lower one."""
+
+
+def _p_tail(observed: np.ndarray, sims: np.ndarray, tail: str, estimator: str) -> np.ndarray:
+    """p in the statistic's ``tail`` (:func:`_p_lower` of the signed values, or two-sided)."""
+    if tail == "two-sided":
+        return np.minimum(1.0, 2.0 * np.minimum(_p_lower(observed, sims, estimator),
+                                                _p_lower(-observed, -sims, estimator)))
+    return _p_lower(SIGN[tail] * observed, SIGN[tail] * sims, estimator)
+
+
 def _reduce(observed: xr.DataArray, sims: xr.DataArray, *, tail: str, estimator: str, limits: str) -> xr.DataArray:
     """``(..., result)`` with value, median, low, high and p of one variable."""
-    sign = 1.0 if tail == "lower" else -1.0
 
     def block(obs, sim):
         lims = (_limits_index if limits == "index" else _limits_quantile)(sim)
-        p = _p_lower(sign * obs, sign * sim, estimator)
+        p = _p_tail(obs, sim, tail, estimator)
         return np.concatenate([obs[..., None], lims, p[..., None]], axis=-1)
 
     sims = sims.chunk({"sim": -1}) if sims.chunks is not None else sims
@@ -103,20 +115,27 @@ def _reduce(observed: xr.DataArray, sims: xr.DataArray, *, tail: str, estimator:
     return out.assign_coords(result=RESULT)
 
 
-def _pooled_p(values: np.ndarray) -> np.ndarray:
-    """p (of a lower value) of every member of a pooled ensemble against the others, along
-    axis 0 of ``values (n, ...)``: (#{others ≤ it} + 1) / n, ties counted against it."""
-    return scipy.stats.rankdata(values, axis=0, method="max") / values.shape[0]
+def _pooled_p(values: np.ndarray, tail: str) -> np.ndarray:
+    """p in ``tail`` of every member of a pooled ensemble against the others, along axis 0 of
+    ``values (n, ...)``: (#{others at least as extreme} + 1) / n, ties counted against it
+    (two-sided: min(1, 2 min(lower, upper)))."""
+    def lower(v):
+        return scipy.stats.rankdata(v, axis=0, method="max") / v.shape[0]
+
+    if tail == "two-sided":
+        return np.minimum(1.0, 2.0 * np.minimum(lower(values), lower(-values)))
+    return lower(SIGN[tail] * values)
 
 
-def _patch_statistics(pooled: np.ndarray, finite: np.ndarray) -> np.ndarray:
+def _patch_statistics(pooled: np.ndarray, finite: np.ndarray, tail: str) -> np.ndarray:
     """The statistic ``(n, npatch)`` of every member of a pooled ensemble in every patch
-    (larger: more extreme), from ``pooled (n, npatch[, nnu])`` (lower: more extreme) and
-    ``finite (npatch[, nnu])``, where every member is finite: minus the value, or the Fisher
-    statistic of the finite thresholds (each threshold's p the rank of the value)."""
+    (larger: more extreme), from ``pooled (n, npatch[, nnu])`` and ``finite (npatch[, nnu])``,
+    where every member is finite: the value signed by its one-sided ``tail`` (two-sided: minus
+    its p), or the Fisher statistic of the finite thresholds (each threshold's p the rank of the
+    value in ``tail``)."""
     if pooled.ndim == 2:
-        return -pooled
-    p = _pooled_p(np.where(finite, pooled, 0.0))
+        return -_pooled_p(pooled, tail) if tail == "two-sided" else -SIGN[tail] * pooled
+    p = _pooled_p(np.where(finite, pooled, 0.0), tail)
     return -2.0 * np.where(finite, np.log(p), 0.0).sum(axis=-1)
 
 
@@ -136,12 +155,11 @@ def local_inference(observed: xr.DataArray, sims: xr.DataArray, *, tail: str = "
     ``patch_p(patch)``, ``global_p``, ``global_patch`` (the patch of the smallest nominal p)
     and, with ``nu``, ``patch_thresholds(patch)`` (thresholds combined).
     """
-    sign = 1.0 if tail == "lower" else -1.0
     if "nu" in observed.dims:
         window = statistics.nu_window(*nu_range)
         observed, sims = observed.sel(nu=window), sims.sel(nu=window)
-    pooled = sign * np.concatenate([np.asarray(observed.transpose("patch", ...).values, np.float64)[None],
-                                    np.asarray(sims.transpose("sim", "patch", ...).values, np.float64)])
+    pooled = np.concatenate([np.asarray(observed.transpose("patch", ...).values, np.float64)[None],
+                             np.asarray(sims.transpose("sim", "patch", ...).values, np.float64)])
     finite = np.isfinite(pooled).all(axis=0)
     used = finite.any(axis=-1) if finite.ndim == 2 else finite
     if not used.any():
@@ -149,7 +167,7 @@ def local_inference(observed: xr.DataArray, sims: xr.DataArray, *, tail: str = "
                          "of too few pixels for every threshold bin: measure with larger patches, a lower "
                          "patches.nside or a larger radius_deg, into another group)")
     n = pooled.shape[0]
-    stat = _patch_statistics(pooled, finite)
+    stat = _patch_statistics(pooled, finite, tail)
     patch_p = np.where(used, np.sum(stat >= stat[0], axis=0) / n, np.nan)
     spread = stat.std(axis=0)
     z = np.where(used & (spread > 0), (stat - stat.mean(axis=0)) / np.where(spread > 0, spread, 1.0), -np.inf)
@@ -177,16 +195,15 @@ def combine_thresholds(observed: xr.DataArray, sims: xr.DataArray, *, tail: str 
     p-value), its Fisher statistic −2 Σ ln p, and the calibrated p the rank of the data's
     Fisher statistic among all N + 1 (valid at any N and any correlation between thresholds:
     under the null the members are exchangeable)."""
-    sign = 1.0 if tail == "lower" else -1.0
-    pooled = sign * np.concatenate([np.asarray(observed.transpose("nu").values, np.float64)[None],
-                                    np.asarray(sims.transpose("sim", "nu").values, np.float64)])
+    pooled = np.concatenate([np.asarray(observed.transpose("nu").values, np.float64)[None],
+                             np.asarray(sims.transpose("sim", "nu").values, np.float64)])
     bad = ~np.isfinite(pooled).all(axis=1)
     if bad.any():
         which = ", ".join(filter(None, ("the data" if bad[0] else "", f"sims {first_ids(sims.sim.values[bad[1:]])}"
                                         if bad[1:].any() else "")))
         raise ValueError(f"{sims.name}: cannot combine thresholds with non-finite values (in {which}): empty "
                          "threshold bins? narrow the nu range (infer.nu_range)")
-    p = _pooled_p(pooled)
+    p = _pooled_p(pooled, tail)
     fisher = -2.0 * np.log(p).sum(axis=1)
     fisher_p = float(scipy.stats.combine_pvalues(p[0], method="fisher").pvalue)
     calibrated = np.sum(fisher >= fisher[0]) / fisher.size

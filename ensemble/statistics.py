@@ -77,7 +77,8 @@ class Statistic:
     name: the variable; dims: its dims besides ``sim``; derive: ``derive(values) -> array
     (nsim, *dims)`` from ``values``, the :data:`KERNEL_INPUTS` and the statistics before it
     (numpy arrays with a leading sim axis); tail: the p-value tail of the inference (``"lower"``:
-    a simulation below the data, ``"upper"``: above) or None (not inferred); fields: the map
+    a simulation below the data, ``"upper"``: above, ``"two-sided"``: as far from the middle,
+    either way) or None (not inferred); fields: the map
     fields it reads; label: its axis label in figures (TeX); combine: also combine its
     per-threshold p-values (Fisher, calibrated) and correlate its thresholds; beta: also fit a
     Beta distribution per threshold (values in (0, 1]; one entry at most); requires: optional
@@ -107,8 +108,9 @@ class Statistic:
     def __post_init__(self):
         if self.name in KERNEL_INPUTS:
             raise ValueError(f"statistic {self.name!r}: the name of a kernel input {KERNEL_INPUTS}")
-        if self.tail not in (None, "lower", "upper"):
-            raise ValueError(f"statistic {self.name!r}: tail {self.tail!r}, expected 'lower', 'upper' or None")
+        if self.tail not in (None, "lower", "upper", "two-sided"):
+            raise ValueError(f"statistic {self.name!r}: tail {self.tail!r}, expected 'lower', 'upper', 'two-sided' "
+                             "or None")
         if not set(self.fields) <= set(ALL_FIELDS):
             raise ValueError(f"statistic {self.name!r}: fields {self.fields}, expected some of {ALL_FIELDS}")
         if not set(self.requires) <= set(OPTIONAL_INPUTS):
@@ -271,11 +273,11 @@ for _stat in (
     Statistic("f", ("direction",), _f, requires=("directions",), label=r"$f(n)$", long_name="f(n) = n^T M n"),
     Statistic("field_mean", (), _field_mean, fields=("u",), label="mean", long_name="mean over the mask"),
     Statistic("field_std", (), _field_std, fields=("u",), label="std", long_name="std over the mask"),
-    Statistic("V0", ("nu",), _v0, tail="lower", combine=True, fields=("u",), requires=("above",), default=False,
+    Statistic("V0", ("nu",), _v0, tail="two-sided", combine=True, fields=("u",), requires=("above",), default=False,
               label=r"$V_0$", long_name="V0: unmasked area fraction with u >= nu (the bin centre)"),
-    Statistic("V1", ("nu",), _v1, tail="lower", combine=True, default=False, label=r"$V_1$",
+    Statistic("V1", ("nu",), _v1, tail="two-sided", combine=True, default=False, label=r"$V_1$",
               long_name="V1: contour length per unit area / 4 in the bin (tr W1 * 4 pi / A)"),
-    Statistic("V2", ("nu",), _v2, tail="lower", combine=True, fields=ALL_FIELDS, requires=("curvature",),
+    Statistic("V2", ("nu",), _v2, tail="two-sided", combine=True, fields=ALL_FIELDS, requires=("curvature",),
               default=False, label=r"$V_2$",
               long_name="V2: integrated geodesic curvature of the contours per unit area / 2 pi in the bin"),
     Statistic("alpha_local", ("patch", "nu"), _alpha_local, tail="lower", requires=("patches",),
@@ -288,11 +290,11 @@ for _stat in (
               attrs={"units": "sr^(1/2)"}),
     Statistic("D_local", ("patch",), _d_local, tail="upper", requires=("patches",), label=r"$\mathcal{D}$ (patch)",
               long_name="D of each patch: ratio of the eigenvalues of its M projected on the tangent plane at its centre"),
-    Statistic("V0_local", ("patch", "nu"), _v0_local, tail="lower", fields=("u",), requires=("patches", "above"),
+    Statistic("V0_local", ("patch", "nu"), _v0_local, tail="two-sided", fields=("u",), requires=("patches", "above"),
               default=False, label=r"$V_0$ (patch)", long_name="V0 of each patch (area fraction of the patch)"),
-    Statistic("V1_local", ("patch", "nu"), _v1_local, tail="lower", requires=("patches",), default=False,
+    Statistic("V1_local", ("patch", "nu"), _v1_local, tail="two-sided", requires=("patches",), default=False,
               label=r"$V_1$ (patch)", long_name="V1 of each patch (per unit area of the patch)"),
-    Statistic("V2_local", ("patch", "nu"), _v2_local, tail="lower", fields=ALL_FIELDS,
+    Statistic("V2_local", ("patch", "nu"), _v2_local, tail="two-sided", fields=ALL_FIELDS,
               requires=("patches", "curvature"), default=False, label=r"$V_2$ (patch)",
               long_name="V2 of each patch (per unit area of the patch)"),
 ):

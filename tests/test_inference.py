@@ -165,6 +165,32 @@ def test_calibration_uses_the_statistic_tail():
     assert float(lower.calibrated_p) == pytest.approx(2 / 5) and float(upper.calibrated_p) == pytest.approx(4 / 5)
 
 
+def test_a_two_sided_tail_finds_an_excess_and_a_deficit():
+    """V0-V2 are two-sided: data beyond every one of 99 simulations, above or below, at 5
+    thresholds has p = 2/100 at each, the smallest combined p, and the lowest local p; data at
+    the simulations' middle has p = 1. Those of a lower tail miss the excess (p = 1)."""
+    from ensemble import statistics
+
+    assert all(statistics.STATISTICS[n].tail == "two-sided" for n in ("V0", "V1", "V2", "V1_local"))
+    rng = np.random.default_rng(3)
+    nu = np.linspace(-1, 1, 5)
+    sims = xr.DataArray(rng.normal(size=(99, 5)), dims=("sim", "nu"), coords={"sim": np.arange(99), "nu": nu})
+    for shift, p in ((8.0, 0.02), (-8.0, 0.02), (None, 1.0)):
+        values = np.full(5, shift) if shift is not None else np.median(sims.values, axis=0)
+        observed = xr.DataArray(values, dims="nu", coords={"nu": nu})
+        reduced = inference._reduce(observed, sims, tail="two-sided", estimator="add-one", limits="index")
+        np.testing.assert_allclose(reduced.sel(result="p"), p)
+        combined = inference.combine_thresholds(observed, sims, tail="two-sided")
+        assert (float(combined.calibrated_p) == 0.01) == (shift is not None)
+    excess = xr.DataArray(np.full(5, 8.0), dims="nu", coords={"nu": nu})
+    lower = inference._reduce(excess, sims, tail="lower", estimator="add-one", limits="index")
+    assert (lower.sel(result="p") == 1.0).all()
+    local_sims = sims.expand_dims(patch=[0, 1, 2]).transpose("sim", "patch", "nu").copy()
+    local_observed = xr.concat([sims.isel(sim=0), excess, -excess], "patch").assign_coords(patch=[0, 1, 2])
+    local = inference.local_inference(local_observed, local_sims, tail="two-sided", nu_range=(-1, 1))
+    assert local.patch_p.values[1:].tolist() == [0.01, 0.01] and local.patch_p.values[0] > 0.01
+
+
 @pytest.mark.parametrize("nsim, nnu", [(3, 5), (5, 9)])
 def test_calibrated_p_is_valid_for_few_simulations(nsim, nnu):
     """Under the null (data and simulations drawn alike, correlated thresholds) the calibrated
