@@ -293,8 +293,9 @@ def write_report(results, group: str | None, out, *, spectra: xr.Dataset | None 
     inputs = {"inference": dict(result.attrs),
               **({"noise-only inference": dict(noise.attrs)} if noise is not None else {}),
               **{label: store.open_dataset(path).attrs for label, path in (stores or {}).items()}}
-    texts = {"summary.json": json.dumps(numbers, indent=1, allow_nan=False) + "\n", "summary.txt": _summary_text(numbers),
-             "tables.txt": tables(result), **({"config.yaml": config_text} if config_text else {})}
+    texts = dict(zip(TEXTS, (json.dumps(numbers, indent=1, allow_nan=False) + "\n", _summary_text(numbers),
+                             tables(result), config_text)))
+    texts = {name: text for name, text in texts.items() if text}
     written = pictures + [atomic.write_text(out / name, text) for name, text in texts.items()]
     names = [p.name for p in written] + ["report.html"]
     atomic.write_text(out / FILES, "".join(f"{name}\n" for name in names))
@@ -310,13 +311,18 @@ FILES = "report-files.txt"
 does not write again."""
 
 
+TEXTS = ("summary.json", "summary.txt", "tables.txt", "config.yaml")
+"""The text files of a report besides its page."""
+
+
 def _listed(out: Path) -> set[str]:
-    """The names :data:`FILES` lists in ``out`` (none: empty), plain file names only."""
+    """The names :data:`FILES` lists in ``out`` (none: empty) that a report writes: plain
+    names of its figures (``.png``) and :data:`TEXTS`."""
     try:
         lines = (out / FILES).read_text().splitlines()
     except (FileNotFoundError, NotADirectoryError, UnicodeDecodeError):
         return set()
-    return {name for name in lines if name and name == Path(name).name and name not in (".", "..")}
+    return {name for name in lines if name == Path(name).name and (name.endswith(".png") or name in TEXTS)}
 
 
 def is_current(results, group: str, out, *, spectra: xr.Dataset | None = None, noise_group: str | None = None,

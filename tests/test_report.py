@@ -102,7 +102,7 @@ def test_report_of_a_store_without_maps_or_config(reported, tmp_path, capsys):
     (out / "notes.txt").write_text("mine")
     (out / "mine").mkdir()
     with open(out / report.FILES, "a") as listed:  # names that are not an earlier report's files
-        listed.write("mine\n../run.yaml\n/etc/hostname\n..\n")
+        listed.write(f"mine\n../run.yaml\n/etc/hostname\n..\nnotes.txt\n.png\n{report.FILES}\n")
     (tmp_path / "run.yaml").write_text("kept")
     assert {"spectra.png", "mask.png", "config.yaml"} <= {p.name for p in out.iterdir()}
     assert cli.main(["report", str(results), "--out", str(out), "--quiet"]) == 0
