@@ -86,14 +86,12 @@ def _demo(args) -> int:
 
     from .config import load_config
 
-    from .store import check_outside_stores
+    from .store import check_folder
 
     folder = Path(args.folder)
     if folder.exists() and not folder.is_dir():
         raise ValueError(f"demo folder {folder}: is a file; give a folder (new or existing)")
-    if (folder / "zarr.json").exists():
-        raise ValueError(f"demo folder {folder}: is a zarr store; give another folder")
-    check_outside_stores(folder, "demo folder")
+    check_folder(folder, "demo folder")
     folder.mkdir(parents=True, exist_ok=True)
     embedded = files("ensemble.data") / "demo.yaml"
     (folder / "demo.yaml").write_text(embedded.read_text())

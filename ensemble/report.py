@@ -276,7 +276,7 @@ def write_report(results, group: str | None, out, *, spectra: xr.Dataset | None 
         raise ValueError(f"report.alpha_nu {alpha_nu:g}: outside the thresholds of {results}/{group} "
                          f"({nu[0]:g}..{nu[-1]:g})")
     out = Path(out)
-    store.check_outside_stores(out, "report folder")
+    store.check_folder(out, "report folder")
     (out / "report.html").unlink(missing_ok=True)  # written last: a report cut short is not current
     earlier = _listed(out)
     figures = {**_figures(result, sims, alpha_nu), **_sky_maps(observed)}

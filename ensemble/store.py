@@ -143,6 +143,14 @@ def check_outside_stores(path, label: str) -> None:
             raise ValueError(f"{label} {path} is inside the zarr store {parent}; choose a path outside it")
 
 
+def check_folder(path, label: str) -> None:
+    """ValueError if the folder ``path`` (``label``: what it is, e.g. "report folder") is a
+    zarr store or inside one (:func:`check_outside_stores`)."""
+    if (Path(path) / "zarr.json").exists() or (Path(path) / ".zgroup").exists():
+        raise ValueError(f"{label} {path} is a zarr store; choose another folder")
+    check_outside_stores(path, label)
+
+
 def _check_kind(path: Path, kind: str | None) -> None:
     """ValueError if ``path`` is a file, a folder that is not a zarr store, a store of the
     other kind (``kind``: "map", "result" or None for any), or inside another zarr store."""

@@ -206,3 +206,14 @@ def test_an_undefined_gamma_is_said_in_the_headline(tmp_path):
                "D": 1.1, "D_p": 0.4, "D_median_sims": 1.2, "gamma": None, "D_noise_median_sims": 1.05}
     (tmp_path / "summary.json").write_text(json.dumps(numbers))
     assert ", gamma undefined, noise-only median D 1.05\nreport: " in cli._headline(tmp_path)
+
+
+def test_a_report_into_a_zarr_store_is_refused(reported, capsys):
+    _, results, _ = reported
+    before = sorted(p.name for p in results.iterdir())
+    for out in (results, results.parent / "maps.zarr", results / GROUP):
+        assert cli.main(["report", str(results), "--out", str(out), "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert f"report folder {out} is " in err and ("is a zarr store; choose another folder" in err or
+                                                      "is inside the zarr store" in err)
+    assert sorted(p.name for p in results.iterdir()) == before

@@ -143,7 +143,7 @@ def test_invalid_config_fails_before_any_work(tmp_path, capsys):
     store_dir = tmp_path / "a.zarr"
     store_dir.mkdir()
     (store_dir / "zarr.json").write_text('{"zarr_format": 3, "node_type": "group"}')
-    for folder, said in ((store_dir, "is a zarr store; give another folder"),
+    for folder, said in ((store_dir, "is a zarr store; choose another folder"),
                          (store_dir / "sub", f"is inside the zarr store {store_dir}; choose a path outside it")):
         assert cli.main(["demo", str(folder)]) == 2
         assert said in capsys.readouterr().err
