@@ -144,18 +144,23 @@ def inferred() -> list[Statistic]:
     return [s for s in STATISTICS.values() if s.tail is not None]
 
 
-def select(names=None, patches: bool = False) -> tuple[str, ...]:
+def select(names=None, patches: bool | None = False) -> tuple[str, ...]:
     """The names of a selection of statistics in table order: ``names`` (any order), or by
     default every entry marked ``default`` (the local ones, which require patches, only if
-    ``patches``); ValueError naming an unknown one, or a local one without ``patches``."""
+    ``patches``); ValueError naming an unknown one, a local one without ``patches``, or
+    ``patches`` with no local one (``patches`` None: either is allowed)."""
     if names is None:
-        return tuple(s.name for s in STATISTICS.values() if s.default and (patches or "patches" not in s.requires))
+        return tuple(s.name for s in STATISTICS.values()
+                     if s.default and (patches is not False or "patches" not in s.requires))
     unknown = [n for n in names if n not in STATISTICS]
     if unknown:
         raise ValueError(f"unknown statistics {unknown}; the table holds {list(STATISTICS)}")
     local = [n for n in names if "patches" in STATISTICS[n].requires]
-    if local and not patches:
+    if patches is not None and local and not patches:
         raise ValueError(f"the local statistics {local} need patches (measure.patches in the config)")
+    if patches and not local:
+        raise ValueError(f"statistics {list(names)}: none is local, so the patches would measure nothing; add one of "
+                         f"{[s.name for s in STATISTICS.values() if 'patches' in s.requires]}, or remove the patches")
     return tuple(n for n in STATISTICS if n in set(names))
 
 
@@ -374,7 +379,7 @@ def as_maps(maps, names=None) -> xr.DataArray:
     ``field`` coordinate in any order, else by position (3 fields: :data:`FIELDS`, 6:
     :data:`~ensemble.conventions.ALL_FIELDS`), and ``sim`` ids (positions where the input has
     no ``sim`` coordinate)."""
-    names = select(names, patches=True)
+    names = select(names, patches=None)
     fields = fields_needed(names)
     expected = f"(sim, field={len(fields)}, {PIXEL_DIM}) or (field={len(fields)}, {PIXEL_DIM})"
     if not isinstance(maps, xr.DataArray):

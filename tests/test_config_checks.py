@@ -311,3 +311,12 @@ def test_an_observed_map_beside_lcdm_sims_has_their_spectrum(tmp_path):
     with pytest.raises(ValueError, match=r"generator kind 'lcdm' draws the planck2018 spectrum: spectrum "
                                                  r"'toy' is not it \(leave spectrum unset\)"):
         load(tmp_path, None, generator={**generator, "spectrum": "toy"})
+
+
+def test_patches_without_a_local_statistic_are_refused(tmp_path):
+    """measure.patches with statistics of which none is local would measure nothing per patch
+    (the group then said patch_nside 2 over no local variable)."""
+    with pytest.raises(ValueError, match=r"measure: Value error, statistics \['alpha', 'D', 'V1'\]: none is "
+                                         r"local, so the patches would measure nothing; add one of \['alpha_local'"):
+        load(tmp_path, "measure", statistics=["alpha", "D", "V1"], patches={"nside": 2})
+    assert load(tmp_path, "measure", statistics=["alpha", "D", "D_local"], patches={"nside": 2}).measure.patches

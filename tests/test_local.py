@@ -2,6 +2,8 @@
 implementation (its own membership and its own parallel transport, by Rodrigues rotation), the
 partition identity, and the frame independence of the transported α under exact alm rotations."""
 
+from functools import partial
+
 import healpy as hp
 import numpy as np
 import pytest
@@ -236,8 +238,15 @@ def test_patch_schemes_refuse_bad_settings():
 
 @pytest.mark.parametrize("names", [("alpha",), ("D_local",), ("alpha_transported",)])
 def test_a_single_statistic_can_be_measured(names):
+    """One local statistic with patches, one global one without (with patches: refused, they
+    would measure nothing)."""
     maps = smooth_maps(16, 6, 480.0)
     footprint = masks.Footprint.full_sky(16)
-    ds = statistics.measure(maps, footprint, statistics.Thresholds.uniform(-1, 1, 3), statistics=names,
-                            patches=patches.Patches(nside=1), directions_nside=None)
+    local = "patch" in statistics.STATISTICS[names[0]].dims
+    measure = partial(statistics.measure, maps, footprint, statistics.Thresholds.uniform(-1, 1, 3), statistics=names,
+                      directions_nside=None)
+    ds = measure(patches=patches.Patches(nside=1) if local else None)
     assert list(ds.data_vars) == list(names) and np.isfinite(ds[names[0]]).all()
+    if not local:
+        with pytest.raises(ValueError, match="none is local, so the patches would measure nothing"):
+            measure(patches=patches.Patches(nside=1))
