@@ -179,11 +179,16 @@ def resolved_path(cfg: RunConfig) -> Path:
 
 def check(cfg: RunConfig) -> None:
     """ValueError for what a run of ``cfg`` would refuse before its first step, found without
-    running it: nothing to run, no map store to measure, a generator's own parameters (built
-    here), a mask file (read at the maps' Nside when it is known)."""
+    running it: nothing to run, no map store to measure, statistics without those inferred, a
+    key of ``ingest.stores``, a generator's own parameters (built here), a mask file (read at
+    the maps' Nside when it is known)."""
     resolved_path(cfg)
     if cfg.measure is not None:
         measured_store(cfg)
+        _check_inferred(cfg.measure)
+    if cfg.ingest is not None:
+        for key in cfg.ingest.stores:
+            _store_key(key, cfg.ingest.preparation.field)
     generated(cfg, [])
     if cfg.measure is not None and (cfg.simulate is not None or cfg.measure.source == "stream"):
         footprint(cfg.measure.mask, cfg.generator.nside)
@@ -236,6 +241,16 @@ def _map_tasks(cfg: RunConfig, executor) -> list:
     return out
 
 
+def _check_inferred(m: MeasureConfig) -> None:
+    """ValueError if ``measure.statistics`` lacks one of those a run infers from."""
+    from .pipeline import INFERRED
+
+    lacking = [name for name in INFERRED if m.statistics is not None and name not in m.statistics]
+    if lacking:
+        raise ValueError(f"measure.statistics {m.statistics}: a run infers from {' and '.join(INFERRED)}; "
+                         f"add {' and '.join(lacking)}, or run `ensemble measure` alone")
+
+
 def _result_tasks(cfg: RunConfig, executor) -> list:
     """measure and infer of the group and of the noise-only group; the spectra; the report."""
     from . import pipeline
@@ -244,10 +259,7 @@ def _result_tasks(cfg: RunConfig, executor) -> list:
     from .pipeline import Task
 
     m, rep, out = cfg.measure, cfg.report, []
-    lacking = [name for name in pipeline.INFERRED if m.statistics is not None and name not in m.statistics]
-    if lacking:
-        raise ValueError(f"measure.statistics {m.statistics}: a run infers from {' and '.join(pipeline.INFERRED)}; "
-                         f"add {' and '.join(lacking)}, or run `ensemble measure` alone")
+    _check_inferred(m)
     ensembles = {m.group: lambda: measured_ensemble(cfg)}
     if m.noise_store is not None:
         ensembles[m.noise_group] = lambda: noise_store(m.noise_store, measured_ensemble(cfg))

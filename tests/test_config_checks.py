@@ -268,6 +268,10 @@ def test_least_squares_weights_measure_a_cap_without_positive_weights(tmp_path, 
 @pytest.mark.parametrize("text, error", [
     ("", "the config has no simulate, ingest or measure section: nothing to run"),
     ("measure: {results: r.zarr}\n", "measure: source store needs measure.store (or a simulate or ingest section)"),
+    ("measure: {results: r.zarr, store: m.zarr, statistics: [V1]}\n",
+     "measure.statistics ['V1']: a run infers from alpha and D; add alpha and D, or run `ensemble measure` alone"),
+    ("source: {name: smica, data_dir: d}\ningest: {stores: {'cmb+noise Q': m.zarr}}\n",
+     "ingest.stores: key 'cmb+noise Q': expected KIND or KIND FIELD with FIELD one of ('T', 'E', 'B')"),
 ])
 def test_config_check_refuses_what_a_run_refuses_at_once(tmp_path, capsys, text, error):
     path = tmp_path / "c.yaml"
