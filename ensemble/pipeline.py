@@ -483,10 +483,10 @@ def ingest(ensembles: dict, stores: dict, sims=None, *, skip_bad_files: bool = F
             try:
                 reports[kind], targets[kind] = _open_ingested(kind, Path(path), ensembles[kind], sims, config)
             except FileNotFoundError as exc:  # the source's files are gone: nothing to do if nothing is lacking
-                if not _complete_as_made(Path(path), sims, config):
+                if not _complete_as_made(Path(path), kind, sims, config):
                     raise
-                warnings.warn(f"map store {path}: {exc}; the store holds every sim asked for, made with this "
-                              "config: nothing to ingest (without the files, their changes cannot be seen)",
+                warnings.warn(f"map store {path}: {exc}; the store holds every sim asked for, made with these "
+                              "settings: nothing to ingest (without the files, their changes cannot be seen)",
                               IngestWarning, stacklevel=2)
                 reports[kind], targets[kind] = StoreReport(kind, Path(path)), {}
         held = {k: store.observed_map(p) for k, p in stores.items()}
@@ -569,7 +569,8 @@ def _open_ingested(kind: str, path: Path, ensemble, sims, config: dict | None) -
     table = store.open_table(path, None, template, ids, chunk=1,
                              attrs={**checked, "chunk_size": 1, **provenance_attrs(config)},
                              label=f"map store {path}")
-    listing = {**ensemble.source.listing(), "unavailable_sims": unavailable.tolist()}  # of this run: not compared
+    listing = {**ensemble.source.listing(), "unavailable_sims": unavailable.tolist(),  # of this run: not compared
+               "ingest_settings": _settings_hash(config, kind)}
     store.set_attrs(path, {**listing, "listing_keys": sorted(listing)})
     recorded = store.read_attrs(path).get("inputs", {})
     held = _input_stats(ensemble, table.sims[table.complete])
@@ -594,15 +595,24 @@ def _open_ingested(kind: str, path: Path, ensemble, sims, config: dict | None) -
     return StoreReport(kind, path, unavailable=unavailable.tolist()), todo
 
 
-def _complete_as_made(path: Path, sims, config: dict | None) -> bool:
-    """True if the map store ``path`` was made with the config ``config`` (its recorded hash)
-    and holds, complete and with no chunk lost, its observed map and every sim (of ``sims``,
-    or all it lists)."""
+def _settings_hash(config: dict | None, kind: str) -> str | None:
+    """Hash of what makes the maps of the store of ``kind`` in the config of an ingest (its
+    source, its preparation and the store's key), not of which sims it asks for."""
+    if config is None:
+        return None
+    return config_hash({"source": config.get("source"), "preparation": config.get("ingest", {}).get("preparation"),
+                        "store": kind})
+
+
+def _complete_as_made(path: Path, kind: str, sims, config: dict | None) -> bool:
+    """True if the map store ``path`` was last ingested with the settings of ``config``
+    (:func:`_settings_hash`) and holds, complete and with no chunk lost, its observed map and
+    every sim (of ``sims``, or all it lists)."""
     if config is None or not (path / "zarr.json").exists():
         return False
     table = store.Table(path, None)
     wanted = table.sims if sims is None else store.sim_ids(sims)
-    return (store.read_attrs(path).get("config_hash") == config_hash(config) and table.sims.size > 0
+    return (store.read_attrs(path).get("ingest_settings") == _settings_hash(config, kind) and table.sims.size > 0
             and bool(table.complete.all()) and bool(np.isin(wanted, table.sims).all()) and not table.lost()
             and store.observed_map(path) is not None)
 

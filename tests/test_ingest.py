@@ -246,13 +246,16 @@ def test_an_observed_file_changed_since_the_store_was_made_is_refused(tmp_path, 
 
 
 def test_a_complete_store_needs_no_files_but_an_incomplete_or_other_one_does(tmp_path, datadir, capsys):
-    """Raw files removed (or moved) after ingest: a rerun of the config that made the stores,
-    which hold every sim, has nothing to do and says why; one that lacks a sim, or of another
-    preparation, still needs the files and names what is missing."""
+    """Raw files removed (or moved) after ingest: a rerun with the source and preparation the
+    stores were last ingested with, whose sims they hold, has nothing to do and says why (also
+    for fewer sims, or one store of two); a store that lacks a sim, or another preparation,
+    still needs the files and names what is missing."""
     data = tmp_path / "data"
     shutil.copytree(datadir, data)
     stores = {"cmb+noise": tmp_path / "maps.zarr", "noise": tmp_path / "noise.zarr"}
     cfg = write_config(tmp_path / "a.yaml", run_config(data, stores))
+    assert cli.main(["ingest", write_config(tmp_path / "few.yaml", run_config(data, stores, sims=[0, 1])),
+                     "--quiet"]) == 0  # then grown by the config a.yaml
     assert cli.main(["ingest", cfg, "--quiet"]) == 0
     before = {k: open_maps(p).maps.values for k, p in stores.items()}
     shutil.rmtree(data)
@@ -260,10 +263,13 @@ def test_a_complete_store_needs_no_files_but_an_incomplete_or_other_one_does(tmp
     assert cli.main(["ingest", cfg, "--quiet"]) == 0
     out = capsys.readouterr()
     assert f"(cmb+noise): {len(PAIRS)} sims, prepared 0 now" in out.out and "(noise): 13 sims, prepared 0 now" in out.out
-    assert out.err.count("the store holds every sim asked for, made with this config: nothing to ingest") == 2
+    assert out.err.count("the store holds every sim asked for, made with these settings: nothing to ingest") == 2
     assert f"{data}: no smica map matching" in out.err
     for kind, path in stores.items():
         np.testing.assert_array_equal(open_maps(path).maps.values, before[kind])
+    fewer = run_config(data, {"cmb+noise": stores["cmb+noise"]}, sims=[0, 2])
+    assert cli.main(["ingest", write_config(tmp_path / "fewer.yaml", fewer), "--quiet"]) == 0
+    assert "nothing to ingest" in capsys.readouterr().err
     other = run_config(data, stores)
     other["ingest"]["preparation"]["fwhm_out_arcmin"] = 90.0
     assert cli.main(["ingest", write_config(tmp_path / "b.yaml", other), "--quiet"]) == 2
