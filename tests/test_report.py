@@ -217,3 +217,10 @@ def test_a_report_into_a_zarr_store_is_refused(reported, capsys):
         assert f"report folder {out} is " in err and ("is a zarr store; choose another folder" in err or
                                                       "is inside the zarr store" in err)
     assert sorted(p.name for p in results.iterdir()) == before
+
+
+def test_the_headline_holds_the_combined_p_of_every_statistic_combined():
+    numbers = {"alpha_fisher_p": 0.3, "V1_fisher_p": 0.1, "V1_calibrated_p": 0.2, "D_local_global_p": 0.5}
+    assert report._headline(numbers) == [("alpha_fisher_p", "α Fisher p"), ("V1_fisher_p", "V1 Fisher p"),
+                                         ("V1_calibrated_p", "V1 calibrated p"),
+                                         ("D_local_global_p", "D_local: whole-sky p")]
