@@ -483,8 +483,10 @@ def ingest(ensembles: dict, stores: dict, sims=None, *, skip_bad_files: bool = F
             try:
                 reports[kind], targets[kind] = _open_ingested(kind, Path(path), ensembles[kind], sims, config)
             except FileNotFoundError as exc:  # the source's files are gone: nothing to do if nothing is lacking
-                if not _complete_as_made(Path(path), kind, sims, config):
-                    raise
+                lacking = _lacking(Path(path), kind, sims, config)
+                if lacking:
+                    raise FileNotFoundError(f"map store {path} {lacking}, which needs the source's files: {exc}") \
+                        from None
                 warnings.warn(f"map store {path}: {exc}; the store holds every sim asked for, made with these "
                               "settings: nothing to ingest (without the files, their changes cannot be seen)",
                               IngestWarning, stacklevel=2)
@@ -604,17 +606,21 @@ def _settings_hash(config: dict | None, kind: str) -> str | None:
                         "store": kind})
 
 
-def _complete_as_made(path: Path, kind: str, sims, config: dict | None) -> bool:
-    """True if the map store ``path`` was last ingested with the settings of ``config``
-    (:func:`_settings_hash`) and holds, complete and with no chunk lost, its observed map and
-    every sim (of ``sims``, or all it lists)."""
+def _lacking(path: Path, kind: str, sims, config: dict | None) -> str | None:
+    """What the map store ``path`` lacks to be complete as the settings of ``config`` make it
+    (:func:`_settings_hash`, recorded at its last ingest): None if nothing, else a phrase
+    naming it (other settings, the sims it lacks or whose chunks are lost, its observed map)."""
     if config is None or not (path / "zarr.json").exists():
-        return False
+        return "is not made yet"
+    if store.read_attrs(path).get("ingest_settings") != _settings_hash(config, kind):
+        return "was last ingested with other source or preparation settings"
     table = store.Table(path, None)
-    wanted = table.sims if sims is None else store.sim_ids(sims)
-    return (store.read_attrs(path).get("ingest_settings") == _settings_hash(config, kind) and table.sims.size > 0
-            and bool(table.complete.all()) and bool(np.isin(wanted, table.sims).all()) and not table.lost()
-            and store.observed_map(path) is not None)
+    lost = np.asarray(sorted(table.lost()), dtype=np.int64)  # (chunks of one sim)
+    held = np.setdiff1d(table.sims[table.complete], table.sims[lost])
+    missing = np.setdiff1d(table.sims if sims is None else store.sim_ids(sims), held)
+    if missing.size:
+        return f"lacks {missing.size} sims (ids {first_ids(missing)})"
+    return None if store.observed_map(path) is not None else "lacks its observed map"
 
 
 def _warn_notes(notes, warned: set) -> None:

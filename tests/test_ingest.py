@@ -273,11 +273,16 @@ def test_a_complete_store_needs_no_files_but_an_incomplete_or_other_one_does(tmp
     other = run_config(data, stores)
     other["ingest"]["preparation"]["fwhm_out_arcmin"] = 90.0
     assert cli.main(["ingest", write_config(tmp_path / "b.yaml", other), "--quiet"]) == 2
-    assert capsys.readouterr().err.strip() == f"ensemble ingest: error: {data}: no smica map matching " \
-                                              "COM_CMB_IQU-smica_*_R3.0*_full.fits"
+    assert capsys.readouterr().err.strip() == (
+        f"ensemble ingest: error: map store {stores['cmb+noise']} was last ingested with other source or preparation "
+        f"settings, which needs the source's files: {data}: no smica map matching COM_CMB_IQU-smica_*_R3.0*_full.fits")
     store.unmark(stores["noise"], None, [PAIRS[0]])
+    for chunk in (stores["noise"] / "maps" / "c" / str(PAIRS[3])).rglob("*"):  # (the noise store holds 0..12)
+        if chunk.is_file():
+            chunk.unlink()  # a lost chunk
     assert cli.main(["ingest", cfg, "--quiet"]) == 2
-    assert f"{data}: no smica map matching" in capsys.readouterr().err
+    assert f"map store {stores['noise']} lacks 2 sims (ids [{PAIRS[0]}, {PAIRS[3]}]), which needs the source's " \
+           f"files: {data}: no smica map matching" in capsys.readouterr().err
 
 
 def test_a_sim_whose_file_changed_is_prepared_again(tmp_path, datadir, capsys):
