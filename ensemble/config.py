@@ -103,7 +103,8 @@ class ObservedConfig(_Model):
             **{k: run.params[k] for k in MAP_LAYOUT if k in run.params}, **self.params}
         update = {k: v for k, v in (("kind", self.kind), ("root_seed", self.root_seed),
                                      ("params", params)) if v is not None}
-        return GeneratorConfig(**{**run.model_dump(), **update})
+        base = run.model_dump(exclude={"spectrum"} if self.kind in FIXED_SPECTRA else set())  # (its own)
+        return GeneratorConfig(**{**base, **update})
 
 
 MAX_SIMS = 10_000_000
@@ -543,8 +544,8 @@ def _validated(model: type[BaseModel], data: dict, where: str) -> BaseModel:
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        lines = [f"  {'.'.join(map(str, e['loc']))}: {e['msg']}" if e["loc"] else
-                 f"  {e['msg'].removeprefix('Value error, ')}" for e in exc.errors()]
+        lines = [f"  {'.'.join(map(str, e['loc'])) + ': ' if e['loc'] else ''}{e['msg'].removeprefix('Value error, ')}"
+                 for e in exc.errors()]
         raise ValueError(f"{where}: invalid\n" + "\n".join(lines)) from None
     except ValueError as exc:
         raise ValueError(f"{where}: invalid\n{exc}") from None

@@ -179,16 +179,15 @@ def resolved_path(cfg: RunConfig) -> Path:
 
 def check(cfg: RunConfig) -> None:
     """ValueError for what a run of ``cfg`` would refuse before its first step, found without
-    running it: nothing to run, no map store to measure, statistics without those inferred, a
-    key of ``ingest.stores``, a generator's own parameters (built here), a mask file (read at
-    the maps' Nside when it is known)."""
+    running it: nothing to run, no map store to measure, statistics without those inferred, the
+    source's options and the keys of ``ingest.stores`` (the sources built), a generator's own
+    parameters (built here), a mask file (read at the maps' Nside when it is known)."""
     resolved_path(cfg)
     if cfg.measure is not None:
         measured_store(cfg)
         _check_inferred(cfg.measure)
     if cfg.ingest is not None:
-        for key in cfg.ingest.stores:
-            _store_key(key, cfg.ingest.preparation.field)
+        prepared_ensembles(cfg)  # (the sources built: their options and kinds, no file read)
     generated(cfg, [])
     if cfg.measure is not None and (cfg.simulate is not None or cfg.measure.source == "stream"):
         footprint(cfg.measure.mask, cfg.generator.nside)

@@ -73,7 +73,7 @@ def test_an_observed_map_outside_the_ensemble_is_accepted(tmp_path, observed, me
      r"mask kind file does not use column, threshold \(column: kind fits; threshold: kind fits\)"),
 ])
 def test_a_mask_key_its_kind_does_not_use_is_refused(tmp_path, mask, unused):
-    with pytest.raises(ValueError, match=rf"\n  measure\.mask: Value error, {unused}$"):
+    with pytest.raises(ValueError, match=rf"\n  measure\.mask: {unused}$"):
         load(tmp_path, "measure", mask=mask)
 
 
@@ -109,17 +109,17 @@ def test_merge_keys_may_override(tmp_path):
 
 
 @pytest.mark.parametrize("thresholds, error", [
-    ({"nu": [1.0, 0.0, -1.0], "dnu": 0.5}, r"measure\.thresholds: Value error, nu must be strictly increasing, "
+    ({"nu": [1.0, 0.0, -1.0], "dnu": 0.5}, r"measure\.thresholds: nu must be strictly increasing, "
                                            r"got \[1\.0, 0\.0, -1\.0\]"),
-    ({"nu": [0.0, 0.0], "dnu": 0.5}, r"measure\.thresholds: Value error, nu must be strictly increasing"),
+    ({"nu": [0.0, 0.0], "dnu": 0.5}, r"measure\.thresholds: nu must be strictly increasing"),
     ({"start": float("-inf"), "stop": 2.0, "num": 5}, r"measure\.thresholds\.start: Input should be a finite number"),
     ({"nu": [0.0, float("nan")], "dnu": 0.5}, r"measure\.thresholds\.nu\.1: Input should be a finite number"),
     ({"num": 5, "dnu": float("inf")}, r"measure\.thresholds\.dnu: Input should be a finite number"),
     ({"nu": [], "dnu": 0.5}, r"measure\.thresholds\.nu: List should have at least 1 item"),
-    ({"num": 1, "dnu": 0.5}, r"measure\.thresholds: Value error, num: 1 threshold lies at start \(-2\), not between "
+    ({"num": 1, "dnu": 0.5}, r"measure\.thresholds: num: 1 threshold lies at start \(-2\), not between "
                              r"start and stop \(2\): give nu: \[x\] and dnu"),
     ({"nu": [0, 1], "dnu": 0.5, "num": 9, "start": 5, "stop": 1},
-     r"measure\.thresholds: Value error, start, stop, num: not used with explicit nu \(give nu and dnu, or start, "
+     r"measure\.thresholds: start, stop, num: not used with explicit nu \(give nu and dnu, or start, "
      r"stop and num\)"),
 ])
 def test_thresholds_the_run_would_refuse_are_refused(tmp_path, thresholds, error):
@@ -131,7 +131,7 @@ def test_a_chunk_larger_than_the_simulations_is_refused(tmp_path):
     """A chunk_size given larger than the sims is refused; the default (16) is not, so that a
     store of a few sims can grow later with the same chunks."""
     error = r"chunk_size 2048 exceeds the number of sims, 24 \(sims 0-23\): give chunk_size at most 24"
-    with pytest.raises(ValueError, match=rf"\n  simulate: Value error, {error}$"):
+    with pytest.raises(ValueError, match=rf"\n  simulate: {error}$"):
         load(tmp_path, simulate={**RUN["simulate"], "chunk_size": 2048})
     assert load(tmp_path, "simulate", chunk_size=24).simulate.chunk_size == 24
     few = {k: v for k, v in RUN["simulate"].items() if k != "chunk_size"}
@@ -171,8 +171,8 @@ def test_infinite_or_nan_numbers_are_refused_in_every_section(tmp_path, section,
 
 
 @pytest.mark.parametrize("statistics, patches, error", [
-    (["alpha", "Dee"], None, r"measure: Value error, unknown statistics \['Dee'\]; the table holds \['alpha', "),
-    (["alpha", "D", "alpha_local"], None, r"measure: Value error, the local statistics \['alpha_local'\] need "
+    (["alpha", "Dee"], None, r"measure: unknown statistics \['Dee'\]; the table holds \['alpha', "),
+    (["alpha", "D", "alpha_local"], None, r"measure: the local statistics \['alpha_local'\] need "
                                           r"patches \(measure\.patches in the config\)$"),
     ([], None, r"measure\.statistics: List should have at least 1 item"),
 ])
@@ -272,6 +272,8 @@ def test_least_squares_weights_measure_a_cap_without_positive_weights(tmp_path, 
      "measure.statistics ['V1']: a run infers from alpha and D; add alpha and D, or run `ensemble measure` alone"),
     ("source: {name: smica, data_dir: d}\ningest: {stores: {'cmb+noise Q': m.zarr}}\n",
      "ingest.stores: key 'cmb+noise Q': expected KIND or KIND FIELD with FIELD one of ('T', 'E', 'B')"),
+    ("source: {name: smica, data_dir: d}\ningest: {stores: {foo: m.zarr}}\n",
+     "kind must be one of ('cmb+noise', 'cmb', 'noise'), got 'foo'"),
 ])
 def test_config_check_refuses_what_a_run_refuses_at_once(tmp_path, capsys, text, error):
     path = tmp_path / "c.yaml"
@@ -315,12 +317,14 @@ def test_an_observed_map_beside_lcdm_sims_has_their_spectrum(tmp_path):
     with pytest.raises(ValueError, match=r"generator kind 'lcdm' draws the planck2018 spectrum: spectrum "
                                                  r"'toy' is not it \(leave spectrum unset\)"):
         load(tmp_path, None, generator={**generator, "spectrum": "toy"})
+    beside = load(tmp_path, "simulate", observed={"kind": "lcdm", "root_seed": 99})  # toy sims, an lcdm observed map
+    assert beside.simulate.observed.generator(beside.generator).spectrum == "planck2018"
 
 
 def test_patches_without_a_local_statistic_are_refused(tmp_path):
     """measure.patches with statistics of which none is local would measure nothing per patch
     (the group then said patch_nside 2 over no local variable)."""
-    with pytest.raises(ValueError, match=r"measure: Value error, statistics \['alpha', 'D', 'V1'\]: none is "
+    with pytest.raises(ValueError, match=r"measure: statistics \['alpha', 'D', 'V1'\]: none is "
                                          r"local, so the patches would measure nothing; add one of \['alpha_local'"):
         load(tmp_path, "measure", statistics=["alpha", "D", "V1"], patches={"nside": 2})
     assert load(tmp_path, "measure", statistics=["alpha", "D", "D_local"], patches={"nside": 2}).measure.patches
