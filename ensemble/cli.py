@@ -69,9 +69,12 @@ def _headline(out: Path) -> str:
     """The run's headline numbers (from its summary) and where its report is."""
     import json
 
+    from .report import combined_rows
+
     n = json.loads((out / "summary.json").read_text())
     extra = "".join(f", {label} {'undefined' if n[key] is None else f'{n[key]:.4g}'}" for key, label in
-                    (("gamma", "gamma"), ("D_noise_median_sims", "noise-only median D")) if key in n)
+                    (*combined_rows(n), ("gamma", "gamma"), ("D_noise_median_sims", "noise-only median D"))
+                    if key in n)
     return (f"{n['n_sims']} sims, mask {n['mask']} (f_sky {n['fsky']:.3f}): alpha Fisher p {n['alpha_fisher_p']:.4g}, "
             f"calibrated p {n['alpha_calibrated_p']:.4g}; D {n['D']:.4g} (p {n['D_p']:.4g}, sims' median "
             f"{n['D_median_sims']:.4g}){extra}\nreport: {out / 'report.html'}")
@@ -85,7 +88,6 @@ def _demo(args) -> int:
     from importlib.resources import files
 
     from .config import load_config
-
     from .store import check_folder
 
     folder = Path(args.folder)

@@ -369,14 +369,19 @@ def _table(head, rows, keys: bool = False) -> str:
                                         for row in rows) + "</table>"
 
 
+def combined_rows(numbers: dict) -> list[tuple[str, str]]:
+    """``(key, label)`` of the combined p's in ``numbers`` of every statistic combined over
+    thresholds but α (V0, V1, V2: Fisher, calibrated)."""
+    rows = [(f"{s.name}_{key}", f"{s.name} {label} p") for s in statistics.inferred() if s.combine
+            and s.name != "alpha" for key, label in (("fisher_p", "Fisher"), ("calibrated_p", "calibrated"))]
+    return [(key, label) for key, label in rows if key in numbers]
+
+
 def _headline(numbers: dict) -> list[tuple[str, str]]:
-    """The rows of the headline table present in ``numbers``: :data:`HEADLINE`, then the
-    combined p's of every other statistic combined over thresholds (V0, V1, V2) and the
-    whole-sky p of every local statistic."""
-    combined = [(f"{s.name}_{key}", f"{s.name} {label} p") for s in statistics.inferred() if s.combine
-                and s.name != "alpha" for key, label in (("fisher_p", "Fisher"), ("calibrated_p", "calibrated"))]
+    """The rows of the headline table present in ``numbers``: :data:`HEADLINE`, then
+    :func:`combined_rows` and the whole-sky p of every local statistic."""
     local = [(f"{s.name}_global_p", f"{s.name}: whole-sky p") for s in statistics.inferred() if "patch" in s.dims]
-    return [(key, label) for key, label in (*HEADLINE, *combined, *local) if key in numbers]
+    return [(key, label) for key, label in (*HEADLINE, *combined_rows(numbers), *local) if key in numbers]
 
 
 def _patch_table(result: xr.Dataset) -> str:

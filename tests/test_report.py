@@ -206,6 +206,8 @@ def test_an_undefined_gamma_is_said_in_the_headline(tmp_path):
                "D": 1.1, "D_p": 0.4, "D_median_sims": 1.2, "gamma": None, "D_noise_median_sims": 1.05}
     (tmp_path / "summary.json").write_text(json.dumps(numbers))
     assert ", gamma undefined, noise-only median D 1.05\nreport: " in cli._headline(tmp_path)
+    (tmp_path / "summary.json").write_text(json.dumps({**numbers, "V1_fisher_p": 0.01, "V1_calibrated_p": 0.02}))
+    assert "sims' median 1.2), V1 Fisher p 0.01, V1 calibrated p 0.02, gamma undefined" in cli._headline(tmp_path)
 
 
 def test_a_report_into_a_zarr_store_is_refused(reported, capsys):
