@@ -692,7 +692,7 @@ def sensitivity(out, *, dust=None, dust_fwhm_arcmin: float = 5.0, anisotropy: fl
              "D": float(result.D.sel(gamma=g, result="value")), "D_p": float(result.D.sel(gamma=g, result="p"))}
             for g in result.gamma.values]
     summary = {"signal": source, "fsky": footprint.fsky, "nsims": nsims, "rows": rows}
-    atomic.write_text(out / "summary.json", json.dumps(jsonable(summary), indent=2, allow_nan=False))  # (γ null: no noise)
+    atomic.write_text(out / "summary.json", json.dumps(jsonable(summary), indent=2, allow_nan=False))  # γ ∞: null
     return summary
 
 
