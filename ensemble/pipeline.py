@@ -610,8 +610,10 @@ def _lacking(path: Path, kind: str, sims, config: dict | None) -> str | None:
     """What the map store ``path`` lacks to be complete as the settings of ``config`` make it
     (:func:`_settings_hash`, recorded at its last ingest): None if nothing, else a phrase
     naming it (other settings, the sims it lacks or whose chunks are lost, its observed map)."""
-    if config is None or not (path / "zarr.json").exists():
+    if not (path / "zarr.json").exists():
         return "is not made yet"
+    if config is None:
+        return "cannot be checked against the settings of an ingest without a config"
     if store.read_attrs(path).get("ingest_settings") != _settings_hash(config, kind):
         return "was last ingested with other source or preparation settings"
     table = store.Table(path, None)
