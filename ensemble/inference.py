@@ -31,6 +31,8 @@ Local statistics (a ``patch`` dim)
 
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
 import scipy.stats
 import xarray as xr
@@ -91,12 +93,17 @@ SIGN = {"lower": 1.0, "upper": -1.0}
 """The sign that makes a one-sided tail a lower one."""
 
 
-def _p_tail(observed: np.ndarray, sims: np.ndarray, tail: str, estimator: str) -> np.ndarray:
-    """p in the statistic's ``tail`` (:func:`_p_lower` of the signed values, or two-sided)."""
+def _in_tail(p_lower: Callable[[float], np.ndarray], tail: str) -> np.ndarray:
+    """The p in ``tail`` from ``p_lower(sign)``, the p of a lower value among the values times
+    ``sign``: one-sided, that of the tail's sign; two-sided, min(1, 2 min(lower, upper))."""
     if tail == "two-sided":
-        return np.minimum(1.0, 2.0 * np.minimum(_p_lower(observed, sims, estimator),
-                                                _p_lower(-observed, -sims, estimator)))
-    return _p_lower(SIGN[tail] * observed, SIGN[tail] * sims, estimator)
+        return np.minimum(1.0, 2.0 * np.minimum(p_lower(1.0), p_lower(-1.0)))
+    return p_lower(SIGN[tail])
+
+
+def _p_tail(observed: np.ndarray, sims: np.ndarray, tail: str, estimator: str) -> np.ndarray:
+    """p in the statistic's ``tail`` (:func:`_p_lower` of the signed values)."""
+    return _in_tail(lambda sign: _p_lower(sign * observed, sign * sims, estimator), tail)
 
 
 def _reduce(observed: xr.DataArray, sims: xr.DataArray, *, tail: str, estimator: str, limits: str) -> xr.DataArray:
@@ -119,12 +126,7 @@ def _pooled_p(values: np.ndarray, tail: str) -> np.ndarray:
     """p in ``tail`` of every member of a pooled ensemble against the others, along axis 0 of
     ``values (n, ...)``: (#{others at least as extreme} + 1) / n, ties counted against it
     (two-sided: min(1, 2 min(lower, upper)))."""
-    def lower(v):
-        return scipy.stats.rankdata(v, axis=0, method="max") / v.shape[0]
-
-    if tail == "two-sided":
-        return np.minimum(1.0, 2.0 * np.minimum(lower(values), lower(-values)))
-    return lower(SIGN[tail] * values)
+    return _in_tail(lambda sign: scipy.stats.rankdata(sign * values, axis=0, method="max") / values.shape[0], tail)
 
 
 def _patch_statistics(pooled: np.ndarray, finite: np.ndarray, tail: str) -> np.ndarray:

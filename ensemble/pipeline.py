@@ -617,8 +617,7 @@ def _lacking(path: Path, kind: str, sims, config: dict | None) -> str | None:
     if store.read_attrs(path).get("ingest_settings") != _settings_hash(config, kind):
         return "was last ingested with other source or preparation settings"
     table = store.Table(path, None)
-    lost = np.asarray(sorted(table.lost()), dtype=np.int64)  # (chunks of one sim)
-    held = np.setdiff1d(table.sims[table.complete], table.sims[lost])
+    held = np.setdiff1d(table.sims[table.complete], store.lost_sims(table.lost(), table.sims, table.chunk))
     missing = np.setdiff1d(table.sims if sims is None else store.sim_ids(sims), held)
     if missing.size:
         return f"lacks {missing.size} sims (ids {first_ids(missing)})"

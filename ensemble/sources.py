@@ -19,7 +19,6 @@ separate package.
 from __future__ import annotations
 
 import inspect
-
 import warnings
 from importlib.metadata import entry_points
 from pathlib import Path

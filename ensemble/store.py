@@ -371,9 +371,14 @@ def lost_chunks(folder: Path, node: zarr.Group, complete: np.ndarray, chunk: int
     return dict(sorted(lost.items()))
 
 
+def lost_sims(lost: dict[int, list[str]], sims: np.ndarray, chunk: int) -> np.ndarray:
+    """The ids (of ``sims``, by position) of the chunks ``lost`` (:func:`lost_chunks`)."""
+    return np.concatenate([sims[i * chunk:(i + 1) * chunk] for i in sorted(lost)] or [sims[:0]])
+
+
 def describe_lost(lost: dict[int, list[str]], sims: np.ndarray, chunk: int) -> str:
     """``N sims (ids …; arrays …)`` of the chunks ``lost`` (:func:`lost_chunks`)."""
-    ids = np.concatenate([sims[i * chunk:(i + 1) * chunk] for i in sorted(lost)])
+    ids = lost_sims(lost, sims, chunk)
     names = sorted({name for names in lost.values() for name in names})
     return f"{ids.size} sims (ids {first_ids(ids)}; arrays {', '.join(names)})"
 
@@ -543,10 +548,7 @@ def open_table(path, group: str | None, template: Callable[[], xr.Dataset], sims
     if lost:  # written again by this run
         warnings.warn(f"{label}: the files of {describe_lost(lost, table.sims, table.chunk)} are missing or "
                       "truncated though marked complete; writing them again", LostChunksWarning, stacklevel=2)
-        flags = group_node["complete"]
-        for index in lost:
-            flags[index * table.chunk:(index + 1) * table.chunk] = False
-        table = Table(path, group)
+        table = unmark(path, group, lost_sims(lost, table.sims, table.chunk))
     return table
 
 
