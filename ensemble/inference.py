@@ -35,10 +35,10 @@ from typing import Callable
 
 import numpy as np
 import scipy.stats
-import xarray as xr
 
 from . import statistics
 from .conventions import first_ids
+from .xarrays import xr
 
 RESULT = ["value", "median", "low", "high", "p"]
 ESTIMATORS = ("add-one", "exact")

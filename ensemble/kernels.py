@@ -371,7 +371,8 @@ def fused_batch_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, fun
     tensors alone; 1, also the V0 sums; 2, also the V2 sums (nf = 6: [u, u_;θ, u_;φ, u_;θθ,
     u_;φφ, u_;θφ]). patches: None or a :class:`ensemble.patches.Layout`, whose groups of
     disjoint patches are each summed in one pass (the first pass gives the global sums too).
-    Only the kernel variant asked for is compiled.
+    Only the kernel variant asked for is compiled, and none for a batch of no maps (whose
+    outputs are empty: a result table's template loads no kernel).
 
     Returns tensor (nsim, nnu, 3), counts (nsim, nnu), dtensor (nsim, 6), moments
     (nsim, 3) = [mean, std, number of invalid pixels], above (nsim, nnu) int64 and curvature
@@ -387,12 +388,13 @@ def fused_batch_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, fun
                maps if functionals >= 2 else None, curvature if functionals >= 2 else None)
     args = (maps, runs, ring, azimuth, weights, nu, dnu, domega)
     if patches is None:
-        fused_map_tensors(*args, *targets, None)
+        if nsim:
+            fused_map_tensors(*args, *targets, None)
         return *outputs, None
     shapes = ((nnu, 3, np.float64), (nnu, 2, np.float64), (nnu, np.int64), (6, np.float64), (nnu, np.int64),
               (nnu, np.float64))
     local = tuple(np.zeros((nsim, patches.size, *shape[:-1]), shape[-1]) for shape in shapes)
-    for g, (patch_of, rotation, members) in enumerate(patches.groups):
+    for g, (patch_of, rotation, members) in enumerate(patches.groups if nsim else ()):
         part = tuple(np.zeros((nsim, members.size + 1, *o.shape[2:]), o.dtype) for o in local)  # + the pixels of none
         if g > 0:  # the global sums of the first group stand
             targets = tuple(o if o is None or o is maps else np.empty_like(o) for o in targets)

@@ -7,11 +7,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import xarray as xr
 
 from . import statistics
 from .compute import Executor
 from .conventions import FIELDS, PIXEL_DIM
+from .xarrays import xr
 
 
 @dataclass(frozen=True, eq=False)

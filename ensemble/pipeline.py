@@ -27,13 +27,13 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 import numpy as np
-import xarray as xr
 
 from . import atomic, store
 from .compute import Executor, Interrupted, check_memory, ingest_task_bytes, task_bytes
 from .measurement import MAX_MAPS, MeasurementSpec, measure_batch
 from .conventions import PROVENANCE_KEYS, check_group_name, default_lmax, digest, first_ids, jsonable
 from .provenance import config_hash, provenance_attrs
+from .xarrays import xr
 
 
 class IngestWarning(UserWarning):

@@ -11,13 +11,13 @@ from pathlib import Path
 
 import numpy as np
 import scipy.stats
-import xarray as xr
 from matplotlib.colors import ListedColormap
 from matplotlib.figure import Figure
 
 from . import inference
 from .conventions import UNSEEN
 from .statistics import STATISTICS
+from .xarrays import xr
 
 
 def _axes(figsize=(6, 4)):

@@ -44,12 +44,12 @@ from functools import cached_property
 
 import ducc0
 import numpy as np
-import xarray as xr
 
 from . import sphere
 from .beams import gaussian_beam
 from .conventions import PIXEL_DIM, default_lmax
 from .provenance import provenance_attrs
+from .xarrays import xr
 
 __all__ = [
     "apodize",

@@ -23,11 +23,11 @@ import math
 from pathlib import Path
 
 import numpy as np
-import xarray as xr
 import zarr
 
 from . import statistics
 from .conventions import first_ids, jsonable
+from .xarrays import xr
 
 PARTS = ("sims", "observed", "inference")
 

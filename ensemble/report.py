@@ -15,10 +15,10 @@ import json
 from pathlib import Path
 
 import numpy as np
-import xarray as xr
 
 from . import atomic, inference, query, sphere, statistics, store
 from .conventions import default_lmax, jsonable
+from .xarrays import xr
 
 
 def summary(result: xr.Dataset, spectra: xr.Dataset | None = None, noise: xr.Dataset | None = None) -> dict:

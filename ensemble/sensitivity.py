@@ -19,7 +19,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import xarray as xr
 
 from . import beams, generators, inference, powerspec, sphere, statistics
 from .conventions import default_lmax
@@ -28,6 +27,7 @@ from .masks import Footprint
 from .measurement import MeasurementSpec, measured
 from .noise import WhiteNoise
 from .sphere import nest_to_ring, ring_to_nest
+from .xarrays import xr
 
 
 def bandpass(lmax: int, l_low: int = 35, l_high: int = 40) -> np.ndarray:

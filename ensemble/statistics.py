@@ -26,13 +26,13 @@ from functools import lru_cache, partial
 from typing import Callable, Mapping
 
 import numpy as np
-import xarray as xr
 
 from . import kernels, sphere
 from .conventions import ALL_FIELDS, FIELDS, PIXEL_DIM, SECOND_DERIVATIVES, cell_attrs
 from .masks import Footprint
 from .provenance import provenance_attrs
 from .validation import check_finite
+from .xarrays import xr
 
 KERNEL_INPUTS = ("w1", "counts", "dtensor", "moments", "nu", "dnu", "pixel_area", "area", "directions", "above",
                  "curvature", "patches", "local_w1", "local_qu", "local_counts", "local_dtensor", "local_above",

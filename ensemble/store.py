@@ -41,10 +41,10 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 import numpy as np
-import xarray as xr
 import zarr
 
 from .conventions import ADDED_ATTRS, PROVENANCE_KEYS, digest, first_ids, jsonable
+from .xarrays import xr
 
 
 class StoreMismatch(ValueError):
@@ -298,7 +298,7 @@ def write_dataset(ds: xr.Dataset, path, group: str | None = None) -> None:
     path = Path(path)
     final = path / group if group else path
     tmp = _temporary(path, group or "root")
-    _text_coords(ds).to_zarr(tmp, mode="w", consolidated=False, zarr_format=3)
+    _write_new(_text_coords(ds), tmp)
     if group:
         _require_groups(path, str(Path(group).parent))
     old = _temporary(path, f"old-{group or 'root'}") if final.exists() else None
@@ -307,6 +307,18 @@ def write_dataset(ds: xr.Dataset, path, group: str | None = None) -> None:
     os.rename(tmp, final)
     if old is not None:
         shutil.rmtree(old)
+
+
+def _write_new(ds: xr.Dataset, folder: Path, **kwargs) -> None:
+    """xarray's zarr v3 write of a small Dataset into the new folder ``folder``: made in memory,
+    then written one file per key (zarr's own writes take three trips to its I/O thread per
+    array: 90 against 45 ms for the 18 arrays of an observed measurement)."""
+    keys = {}
+    ds.to_zarr(zarr.storage.MemoryStore(keys), mode="w", consolidated=False, zarr_format=3, **kwargs)
+    for key, buffer in keys.items():
+        file = folder / key
+        file.parent.mkdir(parents=True, exist_ok=True)
+        file.write_bytes(buffer.to_bytes())
 
 
 def _require_groups(path: Path, group: str) -> None:
@@ -527,7 +539,7 @@ def open_table(path, group: str | None, template: Callable[[], xr.Dataset], sims
         ds = template().assign(complete=("sim", np.zeros(0, bool), {"long_name": "this sim is written"}))
         ds = _text_coords(ds).assign_attrs(attrs)
         tmp = _temporary(path, group or "root")
-        ds.to_zarr(tmp, mode="w", consolidated=False, zarr_format=3, encoding=_encoding(ds, chunk))
+        _write_new(ds, tmp, encoding=_encoding(ds, chunk))
         if group:
             _require_groups(path, str(Path(group).parent))
         os.rename(tmp, node)

@@ -297,3 +297,19 @@ def test_what_workers_get_names_stores_by_absolute_paths(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path / "elsewhere")
     assert chunks.path == str(tmp_path / "maps.zarr") and str(maps.path) == "maps.zarr"
     np.testing.assert_array_equal(maps.draw_batch([1]), gen.draw_batch([1], dtype=np.float32))
+
+
+def test_a_new_group_is_written_as_xarray_writes_it(tmp_path):
+    """Groups made in memory and written one file per key hold the files, byte for byte, of
+    xarray's own zarr write, with encodings, text coordinates and attrs."""
+    ds = xr.Dataset({"a": (("sim", "nu"), np.arange(6.0).reshape(2, 3), {"units": "1"}),
+                     "n": ("sim", np.array([3, 4]))},
+                    coords={"sim": [5, 7], "component": ("component", np.array(["a", "b"]))}, attrs={"k": [1, 2]})
+    ds = store._text_coords(ds)
+    encoding = {"a": {"chunks": (1, 3)}}
+    store._write_new(ds, tmp_path / "mine", encoding=encoding)
+    ds.to_zarr(tmp_path / "xarray", mode="w", consolidated=False, zarr_format=3, encoding=encoding)
+    files = sorted(p.relative_to(tmp_path / "xarray") for p in (tmp_path / "xarray").rglob("*") if p.is_file())
+    assert len(files) > 5
+    assert sorted(p.relative_to(tmp_path / "mine") for p in (tmp_path / "mine").rglob("*") if p.is_file()) == files
+    assert all((tmp_path / "mine" / f).read_bytes() == (tmp_path / "xarray" / f).read_bytes() for f in files)
