@@ -387,14 +387,16 @@ def fused_batch_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, fun
     targets = (tensor, counts, dtensor, moments, above if functionals >= 1 else None,
                maps if functionals >= 2 else None, curvature if functionals >= 2 else None)
     args = (maps, runs, ring, azimuth, weights, nu, dnu, domega)
-    if patches is None:
-        if nsim:
-            fused_map_tensors(*args, *targets, None)
-        return *outputs, None
     shapes = ((nnu, 3, np.float64), (nnu, 2, np.float64), (nnu, np.int64), (6, np.float64), (nnu, np.int64),
               (nnu, np.float64))
-    local = tuple(np.zeros((nsim, patches.size, *shape[:-1]), shape[-1]) for shape in shapes)
-    for g, (patch_of, rotation, members) in enumerate(patches.groups if nsim else ()):
+    local = None if patches is None else tuple(np.zeros((nsim, patches.size, *shape[:-1]), shape[-1])
+                                                for shape in shapes)
+    if nsim == 0:
+        return *outputs, local
+    if patches is None:
+        fused_map_tensors(*args, *targets, None)
+        return *outputs, None
+    for g, (patch_of, rotation, members) in enumerate(patches.groups):
         part = tuple(np.zeros((nsim, members.size + 1, *o.shape[2:]), o.dtype) for o in local)  # + the pixels of none
         if g > 0:  # the global sums of the first group stand
             targets = tuple(o if o is None or o is maps else np.empty_like(o) for o in targets)

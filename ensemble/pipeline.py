@@ -239,7 +239,7 @@ def measure(ensemble, results, spec: MeasurementSpec, *, group: str = "default",
         pending = table.pending()
         if pending:  # what was inferred from the group no longer holds
             store.remove_parts(results, group, DERIVED_PARTS)
-        with ThreadPoolExecutor(1) as beside:  # the observed map while the sims' tasks start (its kernel loads)
+        with ThreadPoolExecutor(1) as beside:  # the observed map: its kernel loads while the sims' tasks draw
             observed = beside.submit(_measure_observed, ensemble, spec, results, group,
                                      {**attrs, **provenance_attrs(config)})
             written = _run(executor, _measure_chunk, pending, executor.share(ensemble), executor.share(spec),

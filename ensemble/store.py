@@ -312,7 +312,11 @@ def write_dataset(ds: xr.Dataset, path, group: str | None = None) -> None:
 def _write_new(ds: xr.Dataset, folder: Path, **kwargs) -> None:
     """xarray's zarr v3 write of a small Dataset into the new folder ``folder``: made in memory,
     then written one file per key (zarr's own writes take three trips to its I/O thread per
-    array: 90 against 45 ms for the 18 arrays of an observed measurement)."""
+    array: 90 against 45 ms for the 18 arrays of an observed measurement). Dask-backed data,
+    which the scheduler's workers would write, go to the folder directly."""
+    if ds.chunks:
+        ds.to_zarr(folder, mode="w", consolidated=False, zarr_format=3, **kwargs)
+        return
     keys = {}
     ds.to_zarr(zarr.storage.MemoryStore(keys), mode="w", consolidated=False, zarr_format=3, **kwargs)
     for key, buffer in keys.items():

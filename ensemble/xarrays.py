@@ -4,8 +4,9 @@ arrays made lazy.
 xarray asks of the data of every new variable whether it is a dask array, and its first answer
 imports ``dask.array`` (0.25 s, with scipy.fft and scipy.sparse). No object is a dask array
 before ``dask.array`` is imported, so here the check answers with no type until then, and with
-``dask.array.Array`` from then on. An xarray without this record of duck-array modules keeps
-its own check."""
+``dask.array.Array`` from then on (xarray asks each time; code that kept an earlier answer
+would keep the empty one). An xarray without this record of duck-array modules keeps its own
+check."""
 
 from __future__ import annotations
 
@@ -13,7 +14,11 @@ import importlib
 import sys
 
 import xarray as xr
-from xarray.namedarray import pycompat
+
+try:
+    from xarray.namedarray import pycompat
+except ImportError:  # (another layout of xarray's internals: its own check)
+    pycompat = None
 
 
 class _LazyDask:

@@ -184,19 +184,30 @@ def test_kills_swept_over_the_creation_of_a_group(tmp_path, reference):
 
 
 def _fail_at_write(monkeypatch, n: int, error: OSError):
-    """Make the ``n``-th file written by zarr fail with ``error`` (and every later one)."""
+    """Make the ``n``-th file written by zarr or by the store's writes of new groups
+    (``Path.write_bytes``) fail with ``error`` (and every later one)."""
+    import pathlib
+
     import zarr.storage._local as local
 
-    real = local._put
+    real_put, real_write = local._put, pathlib.Path.write_bytes
     count = {"writes": 0}
 
-    def put(path, value, exclusive=False):
+    def failing(path):
         count["writes"] += 1
         if count["writes"] >= n:
             raise OSError(error.errno, error.strerror, str(path))
-        return real(path, value, exclusive)
+
+    def put(path, value, exclusive=False):
+        failing(path)
+        return real_put(path, value, exclusive)
+
+    def write_bytes(path, data):
+        failing(path)
+        return real_write(path, data)
 
     monkeypatch.setattr(local, "_put", put)
+    monkeypatch.setattr(pathlib.Path, "write_bytes", write_bytes)
     return count
 
 

@@ -307,9 +307,23 @@ def test_a_new_group_is_written_as_xarray_writes_it(tmp_path):
                     coords={"sim": [5, 7], "component": ("component", np.array(["a", "b"]))}, attrs={"k": [1, 2]})
     ds = store._text_coords(ds)
     encoding = {"a": {"chunks": (1, 3)}}
-    store._write_new(ds, tmp_path / "mine", encoding=encoding)
-    ds.to_zarr(tmp_path / "xarray", mode="w", consolidated=False, zarr_format=3, encoding=encoding)
-    files = sorted(p.relative_to(tmp_path / "xarray") for p in (tmp_path / "xarray").rglob("*") if p.is_file())
-    assert len(files) > 5
-    assert sorted(p.relative_to(tmp_path / "mine") for p in (tmp_path / "mine").rglob("*") if p.is_file()) == files
-    assert all((tmp_path / "mine" / f).read_bytes() == (tmp_path / "xarray" / f).read_bytes() for f in files)
+    for name, data in (("numpy", ds), ("dask", ds.chunk({"sim": 1}))):
+        store._write_new(data, tmp_path / name, encoding=encoding)
+        data.to_zarr(tmp_path / f"{name}-xarray", mode="w", consolidated=False, zarr_format=3, encoding=encoding)
+        theirs = tmp_path / f"{name}-xarray"
+        files = sorted(p.relative_to(theirs) for p in theirs.rglob("*") if p.is_file())
+        assert len(files) > 5
+        assert sorted(p.relative_to(tmp_path / name) for p in (tmp_path / name).rglob("*") if p.is_file()) == files
+        assert all((tmp_path / name / f).read_bytes() == (theirs / f).read_bytes() for f in files), name
+
+
+def test_a_new_group_of_dask_data_computed_by_worker_processes_is_written(tmp_path):
+    """Dask-backed data computed on a cluster's worker processes reach the files (in memory,
+    the workers would fill their own copies of the store)."""
+    from distributed import Client, LocalCluster
+
+    ds = xr.Dataset({"a": ("sim", np.arange(4.0))}).chunk({"sim": 2})
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+            Client(cluster):
+        store._write_new(ds, tmp_path / "new")
+    assert np.array_equal(xr.open_zarr(tmp_path / "new", consolidated=False).a.values, np.arange(4.0))
