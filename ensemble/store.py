@@ -314,7 +314,7 @@ def _write_new(ds: xr.Dataset, folder: Path, **kwargs) -> None:
     then written one file per key (zarr's own writes take three trips to its I/O thread per
     array: 90 against 45 ms for the 18 arrays of an observed measurement). Dask-backed data,
     which the scheduler's workers would write, go to the folder directly."""
-    if ds.chunks:
+    if any(v.chunks is not None for v in ds.variables.values()):
         ds.to_zarr(folder, mode="w", consolidated=False, zarr_format=3, **kwargs)
         return
     keys = {}

@@ -307,7 +307,8 @@ def test_a_new_group_is_written_as_xarray_writes_it(tmp_path):
                     coords={"sim": [5, 7], "component": ("component", np.array(["a", "b"]))}, attrs={"k": [1, 2]})
     ds = store._text_coords(ds)
     encoding = {"a": {"chunks": (1, 3)}}
-    for name, data in (("numpy", ds), ("dask", ds.chunk({"sim": 1}))):
+    uneven = ds.assign(n=ds.n.chunk({"sim": 2})).assign(a=ds.a.chunk({"sim": 1}))  # (no Dataset.chunks)
+    for name, data in (("numpy", ds), ("dask", ds.chunk({"sim": 1})), ("uneven", uneven)):
         store._write_new(data, tmp_path / name, encoding=encoding)
         data.to_zarr(tmp_path / f"{name}-xarray", mode="w", consolidated=False, zarr_format=3, encoding=encoding)
         theirs = tmp_path / f"{name}-xarray"
