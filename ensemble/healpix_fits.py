@@ -41,6 +41,7 @@ from __future__ import annotations
 import itertools
 import os
 import re
+import threading
 import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -52,7 +53,7 @@ import numpy as np
 
 from . import sphere
 from .conventions import UNSEEN
-from .kernels import BAD_LIMIT, max_deviation
+from .kernels import BAD_LIMIT, gather_scaled, max_deviation
 from .validation import bad_pixels
 
 __all__ = ["FitsFormatError", "FitsFormatWarning", "HealpixMaps", "BinaryMask", "add_note", "unit_factor", "open_fits",
@@ -223,10 +224,19 @@ def _read_columns(path, table, idx, block_bytes: int = 1 << 24) -> list[np.ndarr
     return [a.ravel() for a in out]
 
 
-@lru_cache(maxsize=2)
 def _nested_rows(nside: int) -> np.ndarray:
     """The row of a NESTED table that holds each RING pixel, ``(npix,)`` int32 (int64 above
-    Nside 8192); cached (at Nside 2048: 200 MB, made in 1 s)."""
+    Nside 8192); cached (at Nside 2048: 200 MB, made in 1–2 s), and made once when threads
+    read at once."""
+    with _NESTED_ROWS_LOCK:
+        return _make_nested_rows(nside)
+
+
+_NESTED_ROWS_LOCK = threading.Lock()
+
+
+@lru_cache(maxsize=2)
+def _make_nested_rows(nside: int) -> np.ndarray:
     npix = sphere.nside_to_npix(nside)
     base = ducc0.healpix.Healpix_Base(nside, "RING")
     rows = np.empty(npix, np.int32 if npix <= np.iinfo(np.int32).max else np.int64)
@@ -240,15 +250,10 @@ def _nested_rows(nside: int) -> np.ndarray:
 def _to_ring(rows: np.ndarray, ordering: str, out: np.ndarray, factor: float = 1.0) -> np.ndarray:
     """A column's ``rows`` ``(npix,)`` (in the file's ``ordering``) times ``factor`` as a RING
     map in ``out`` (float64 ``(npix,)``): values ``float64(row) * factor``, exactly. A NESTED
-    column is gathered through :func:`_nested_rows` in blocks (sequential writes)."""
+    column is gathered through :func:`_nested_rows`."""
     if ordering == "RING":
         return np.multiply(rows, factor, out=out, dtype=out.dtype)
-    source = _nested_rows(sphere.npix_to_nside(rows.size))
-    step = 1 << 18
-    buf = np.empty(min(step, rows.size), rows.dtype)
-    for lo in range(0, rows.size, step):
-        block = np.take(rows, source[lo:lo + step], out=buf[: min(step, rows.size - lo)], mode="clip")
-        np.multiply(block, factor, out=out[lo:lo + step], dtype=out.dtype)
+    gather_scaled(rows, _nested_rows(sphere.npix_to_nside(rows.size)), float(factor), out)
     return out
 
 

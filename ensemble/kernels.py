@@ -52,6 +52,14 @@ def max_deviation(values, center):
     return k, worst
 
 
+@numba.njit(nogil=True, cache=True)
+def gather_scaled(values, rows, factor, out):
+    """``out[i] = float64(values[rows[i]]) * factor`` for every i (a reordering and a unit
+    conversion in one pass; ``rows`` in range)."""
+    for i in range(out.size):
+        out[i] = np.float64(values[rows[i]]) * factor
+
+
 @_jit
 def masked_moments(u, runs):
     """Mean and std (ddof 0) of ``u`` over the pixel runs ``(nrun, 2)``, in one float64 pass

@@ -245,8 +245,9 @@ def map2alm(maps: np.ndarray, lmax: int, spin: int = 0, niter: int = 3, nthreads
     fft = np.flatnonzero(nphi < 2 * lmax + 2)
     fft_geom = {"nphi": nphi[fft], "phi0": geom["phi0"][fft],
                 "ringstart": np.concatenate([[0], np.cumsum(nphi[fft])[:-1]]).astype(np.uint64)}
-    for _ in range(niter):  # in place: the Legendre coefficients are 100 MB at Nside 2048
-        leg = ducc0.sht.alm2leg(alm=alm, lmax=lmax, spin=spin, theta=geom["theta"], nthreads=nthreads)
+    leg = None
+    for _ in range(niter):  # in place, in one buffer: the Legendre coefficients are 100 MB at Nside 2048
+        leg = ducc0.sht.alm2leg(alm=alm, lmax=lmax, spin=spin, theta=geom["theta"], nthreads=nthreads, leg=leg)
         if fft.size:
             rings = ducc0.sht.leg2map(leg=np.ascontiguousarray(leg[:, fft]), nthreads=nthreads, **fft_geom)
         leg *= nphi.astype(np.float64)[None, :, None]

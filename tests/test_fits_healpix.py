@@ -1,6 +1,9 @@
 """Generic HEALPix FITS tables: header checks, column selection, units, UNSEEN, notes and clear
 errors on bad files (Nside 32 look-alikes)."""
 
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
 import healpy as hp
 import numpy as np
 import pytest
@@ -261,6 +264,34 @@ def test_nested_rows_of_ring_pixels():
     rows = healpix_fits._nested_rows(NSIDE)
     np.testing.assert_array_equal(rows, hp.ring2nest(NSIDE, np.arange(12 * NSIDE**2)))
     assert rows.dtype == np.int32 and not rows.flags.writeable and healpix_fits._nested_rows(NSIDE) is rows
+
+
+def test_threads_reading_at_once_make_the_permutation_once(monkeypatch):
+    healpix_fits._make_nested_rows.cache_clear()
+    made, release = [], threading.Event()
+
+    class Base(healpix_fits.ducc0.healpix.Healpix_Base):
+        def ring2nest(self, pix):
+            made.append(pix[0])
+            release.wait(0.05)  # the other threads ask meanwhile
+            return super().ring2nest(pix)
+
+    monkeypatch.setattr(healpix_fits.ducc0.healpix, "Healpix_Base", Base)
+    with ThreadPoolExecutor(4) as pool:
+        got = list(pool.map(lambda _: healpix_fits._nested_rows(16), range(4)))
+    healpix_fits._make_nested_rows.cache_clear()  # not kept with the patched class
+    assert made == [0] and all(g is got[0] for g in got)
+    np.testing.assert_array_equal(got[0], hp.ring2nest(16, np.arange(12 * 16**2)))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.int16, np.uint8])
+@pytest.mark.parametrize("ordering", ["NESTED", "RING"])
+def test_a_column_to_ring_is_its_values_times_the_factor_exactly(dtype, ordering):
+    values = (np.random.default_rng(1).standard_normal(12 * NSIDE**2) * 100).astype(dtype)
+    out = np.empty(values.size)
+    healpix_fits._to_ring(values, ordering, out, 1e6)
+    ring = values[hp.ring2nest(NSIDE, np.arange(values.size))] if ordering == "NESTED" else values
+    assert out.tobytes() == (ring.astype(np.float64) * 1e6).tobytes()
 
 
 @pytest.mark.parametrize("ordering", ["NESTED", "RING"])

@@ -4,6 +4,7 @@ self-contained and hold every figure."""
 
 import base64
 import io
+import os
 import re
 import shutil
 
@@ -68,7 +69,7 @@ def test_run_page_is_complete(page):
 @pytest.mark.skipif(CHROMIUM is None or DRIVER is None,
                     reason="needs the Debian packages chromium and chromium-driver (apt-get install chromium "
                            "chromium-driver)")
-def test_pages_render_in_headless_chromium(pages):
+def test_pages_render_in_headless_chromium(pages, tmp_path):
     page, figures = pages
     webdriver = pytest.importorskip("selenium.webdriver", reason="needs selenium (pip install selenium)")
     from PIL import Image
@@ -79,7 +80,8 @@ def test_pages_render_in_headless_chromium(pages):
                  "--window-size=1200,900"):
         options.add_argument(flag)
     options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    driver = webdriver.Chrome(options=options, service=webdriver.ChromeService(executable_path=DRIVER))
+    service = webdriver.ChromeService(executable_path=DRIVER, env={**os.environ, "TMPDIR": str(tmp_path)})
+    driver = webdriver.Chrome(options=options, service=service)  # (its profile and sockets in tmp_path)
     try:
         driver.get(page.as_uri())
         images = driver.execute_script(
