@@ -75,3 +75,14 @@ def test_weighted_d_tensor_equals_reference(seed, method):
     ds = statistics.measure(maps, footprint, statistics.Thresholds(tuple(nu), dnu))
     np.testing.assert_allclose(ds.M.values, ref["M"], rtol=1e-10)
     np.testing.assert_allclose(float(ds.D), ref["D"], rtol=1e-10)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_invalid_values_are_counted_as_bad_pixels_finds_them(dtype):
+    from ensemble.validation import bad_pixels
+
+    values = np.random.default_rng(3).standard_normal(1001).astype(dtype)
+    values[[0, 17, 300, 301, 998, 1000]] = [np.nan, np.inf, -np.inf, -1.6375e30, 1e30, -1e30]
+    values[500] = 9.9e29  # large, but valid
+    assert kernels.count_invalid(values) == int(bad_pixels(values).sum()) == 6
+    assert kernels.count_invalid(values[:0]) == 0
