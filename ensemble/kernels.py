@@ -52,6 +52,45 @@ def max_deviation(values, center):
     return k, worst
 
 
+_JRLL = np.array([2, 2, 2, 2, 3, 3, 3, 3, 4, 4, 4, 4], np.int64)  # ring-number and longitude offsets of the
+_JPLL = np.array([1, 3, 5, 7, 0, 2, 4, 6, 1, 3, 5, 7], np.int64)  # 12 base pixels (HEALPix's xyf2ring)
+
+
+@numba.njit(nogil=True, cache=True)
+def nested_rows(nside, rows):
+    """``rows[r]`` = the NESTED index of RING pixel r, for every pixel ``(12 nside²,)`` (nside a
+    power of 2): each NESTED index's face and (x, y) bits, then its ring and place in the ring."""
+    order = 0
+    while (1 << order) < nside:
+        order += 1
+    npface = nside * nside
+    npix = 12 * npface
+    ncap = 2 * nside * (nside - 1)
+    nl4 = 4 * nside
+    for p in range(npix):
+        face = p >> (2 * order)
+        ipf = p & (npface - 1)
+        ix = 0
+        iy = 0
+        for b in range(order):
+            ix |= ((ipf >> (2 * b)) & 1) << b
+            iy |= ((ipf >> (2 * b + 1)) & 1) << b
+        jr = _JRLL[face] * nside - ix - iy - 1
+        if jr < nside:  # north polar cap
+            nr, before, shift = jr, 2 * jr * (jr - 1), 0
+        elif jr > 3 * nside:  # south polar cap
+            nr = nl4 - jr
+            before, shift = npix - 2 * (nr + 1) * nr, 0
+        else:
+            nr, before, shift = nside, ncap + (jr - nside) * nl4, (jr - nside) & 1
+        jp = (_JPLL[face] * nr + ix - iy + 1 + shift) // 2
+        if jp > nl4:
+            jp -= nl4
+        elif jp < 1:
+            jp += nl4
+        rows[before + jp - 1] = p
+
+
 @numba.njit(nogil=True, cache=True)
 def gather_scaled(values, rows, factor, out):
     """``out[i] = float64(values[rows[i]]) * factor`` for every i (a reordering and a unit

@@ -1,14 +1,14 @@
 """Generic HEALPix FITS tables: header checks, column selection, units, UNSEEN, notes and clear
 errors on bad files (Nside 32 look-alikes)."""
 
-import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import healpy as hp
 import numpy as np
 import pytest
 
-from ensemble import healpix_fits, lookalike
+from ensemble import healpix_fits, kernels, lookalike
 from ensemble.healpix_fits import FitsFormatError, read_healpix, write_healpix_table
 from ensemble.planck import COMP_MAP_COLUMNS, read_qu
 
@@ -260,27 +260,32 @@ def test_columns_read_in_blocks_of_rows_equal_one_read(lookalike_map, block_byte
         assert g.dtype.isnative and g.tobytes() == e.astype(e.dtype.newbyteorder("=")).tobytes()
 
 
-def test_nested_rows_of_ring_pixels():
-    rows = healpix_fits._nested_rows(NSIDE)
-    np.testing.assert_array_equal(rows, hp.ring2nest(NSIDE, np.arange(12 * NSIDE**2)))
-    assert rows.dtype == np.int32 and not rows.flags.writeable and healpix_fits._nested_rows(NSIDE) is rows
+@pytest.mark.parametrize("nside", [1, 2, 4, NSIDE])
+def test_nested_rows_of_ring_pixels(nside):
+    rows = healpix_fits._nested_rows(nside)
+    np.testing.assert_array_equal(rows, hp.ring2nest(nside, np.arange(12 * nside**2)))
+    assert rows.dtype == np.int32 and not rows.flags.writeable and healpix_fits._nested_rows(nside) is rows
+    wide = np.empty(12 * nside**2, np.int64)  # (the type above Nside 8192)
+    healpix_fits.nested_rows(nside, wide)
+    np.testing.assert_array_equal(wide, rows)
+    with pytest.raises(ValueError, match="Nside 24: a NESTED map has a power of 2"):
+        healpix_fits._nested_rows(24)
 
 
 def test_threads_reading_at_once_make_the_permutation_once(monkeypatch):
     healpix_fits._make_nested_rows.cache_clear()
-    made, release = [], threading.Event()
+    made = []
 
-    class Base(healpix_fits.ducc0.healpix.Healpix_Base):
-        def ring2nest(self, pix):
-            made.append(pix[0])
-            release.wait(0.05)  # the other threads ask meanwhile
-            return super().ring2nest(pix)
+    def slow(nside, rows):
+        made.append(nside)
+        time.sleep(0.05)  # the other threads ask meanwhile
+        kernels.nested_rows(nside, rows)
 
-    monkeypatch.setattr(healpix_fits.ducc0.healpix, "Healpix_Base", Base)
+    monkeypatch.setattr(healpix_fits, "nested_rows", slow)
     with ThreadPoolExecutor(4) as pool:
         got = list(pool.map(lambda _: healpix_fits._nested_rows(16), range(4)))
-    healpix_fits._make_nested_rows.cache_clear()  # not kept with the patched class
-    assert made == [0] and all(g is got[0] for g in got)
+    healpix_fits._make_nested_rows.cache_clear()  # not kept with the patched kernel
+    assert made == [16] and all(g is got[0] for g in got)
     np.testing.assert_array_equal(got[0], hp.ring2nest(16, np.arange(12 * 16**2)))
 
 
