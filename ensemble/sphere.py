@@ -228,7 +228,8 @@ def map2alm(maps: np.ndarray, lmax: int, spin: int = 0, niter: int = 3, nthreads
     """Alms of a full-sky RING map by quadrature plus ``niter`` Jacobi iterations (as healpy).
 
     spin 0: ``(npix,) -> (nalm,)``; spin 2: ``(2, npix) [Q, U] -> (2, nalm) [E, B]``.
-    The iterations work on Legendre coefficients: on rings with more than 2·lmax + 1 pixels
+    The adjoint synthesis and the iterations share one array of Legendre coefficients, and the
+    iterations work on them: on rings with more than 2·lmax + 1 pixels
     the ring FFT round trip is exactly nphi times the identity, so only the polar rings are
     transformed again (at Nside 2048, lmax 383: 6x faster than full round trips, same result
     to 1e-15).
@@ -238,15 +239,16 @@ def map2alm(maps: np.ndarray, lmax: int, spin: int = 0, niter: int = 3, nthreads
     nside = npix_to_nside(maps2.shape[-1])
     geom = ring_info(nside)
     weight = 4 * np.pi / maps2.shape[-1]
-    b = ducc0.sht.adjoint_synthesis(map=maps2, lmax=lmax, spin=spin, nthreads=nthreads, **geom)
+    leg = ducc0.sht.map2leg(map=maps2, mmax=lmax, nthreads=nthreads,
+                            **{k: v for k, v in geom.items() if k != "theta"})  # (100 MB at Nside 2048)
+    b = ducc0.sht.leg2alm(leg=leg, lmax=lmax, spin=spin, theta=geom["theta"], nthreads=nthreads)  # (the adjoint)
     b *= weight
     alm = b.copy()
     nphi = geom["nphi"]
     fft = np.flatnonzero(nphi < 2 * lmax + 2)
     fft_geom = {"nphi": nphi[fft], "phi0": geom["phi0"][fft],
                 "ringstart": np.concatenate([[0], np.cumsum(nphi[fft])[:-1]]).astype(np.uint64)}
-    leg = None
-    for _ in range(niter):  # in place, in one buffer: the Legendre coefficients are 100 MB at Nside 2048
+    for _ in range(niter):  # in place, in the same buffer
         leg = ducc0.sht.alm2leg(alm=alm, lmax=lmax, spin=spin, theta=geom["theta"], nthreads=nthreads, leg=leg)
         if fft.size:
             rings = ducc0.sht.leg2map(leg=np.ascontiguousarray(leg[:, fft]), nthreads=nthreads, **fft_geom)
