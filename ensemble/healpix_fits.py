@@ -238,7 +238,7 @@ _NESTED_ROWS_LOCK = threading.Lock()
 @lru_cache(maxsize=2)
 def _make_nested_rows(nside: int) -> np.ndarray:
     if nside < 1 or nside & (nside - 1):
-        raise ValueError(f"Nside {nside}: a NESTED map has a power of 2")
+        raise ValueError(f"Nside {nside}: NESTED maps need a power of 2")
     npix = sphere.nside_to_npix(nside)
     rows = np.empty(npix, np.int32 if npix <= np.iinfo(np.int32).max else np.int64)
     nested_rows(nside, rows)

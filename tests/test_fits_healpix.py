@@ -268,7 +268,7 @@ def test_nested_rows_of_ring_pixels(nside):
     wide = np.empty(12 * nside**2, np.int64)  # (the type above Nside 8192)
     healpix_fits.nested_rows(nside, wide)
     np.testing.assert_array_equal(wide, rows)
-    with pytest.raises(ValueError, match="Nside 24: a NESTED map has a power of 2"):
+    with pytest.raises(ValueError, match="Nside 24: NESTED maps need a power of 2"):
         healpix_fits._nested_rows(24)
 
 
