@@ -2,9 +2,13 @@
 
 simulate → measure (store and stream) → infer of a planted-anisotropy ensemble, and
 lookalikes → ingest → measure → infer of look-alike Planck files. :func:`outputs` returns
-every number as ``{name: array}``; ``python -m tests.regression`` writes them to
-``tests/data/regression.npz``, which ``test_regression.py`` compares bit for bit. It was written
-before the workflow layer was redesigned: a change that alters it alters results.
+every number as ``{name: array}``; ``test_regression.py`` compares them bit for bit with the
+reference of this machine's :func:`platform`. ``tests/data/regression.npz`` was written on an
+AVX-512 machine before the workflow layer was redesigned; numpy's vectorised sin, cos, exp and
+the BLAS differ in the last bits between CPU families (the D statistic and its weights inherit
+them), so ``python -m tests.regression`` writes ``tests/data/regression-<platform>.npz``: the
+same run on another family, which must be made from a commit that matched the first reference.
+A change that alters the reference of its platform alters results.
 """
 
 import hashlib
@@ -15,7 +19,8 @@ import numpy as np
 import xarray as xr
 import yaml
 
-REFERENCE = Path(__file__).with_name("data") / "regression.npz"
+DATA = Path(__file__).with_name("data")
+REFERENCE = DATA / "regression.npz"
 
 SYNTHETIC = {
     "generator": {"kind": "planted", "nside": 16, "fwhm_arcmin": 60.0, "root_seed": 3, "params": {"strength": 0.5}},
@@ -36,6 +41,22 @@ LOOKALIKE = {
 RESULT_VARS = ("alpha", "tensor", "bin_pixels", "D", "M", "axis", "f", "field_mean", "field_std")
 INFERENCE_VARS = ("alpha", "trace", "D", "alpha_fisher_p", "alpha_calibrated_p", "alpha_correlation", "beta_a",
                   "beta_b")
+
+
+def platform() -> str:
+    """16 hex digits identifying the CPU-dependent numerics of this machine: numpy's sin, cos,
+    exp, log, arccos and a BLAS matrix product on fixed inputs. Machines that agree on it
+    give the same bits."""
+    x = np.linspace(-10.0, 10.0, 4097)
+    a = np.sin(x[:, None] * np.arange(1, 9))
+    parts = (np.sin(x), np.cos(x), np.exp(x), np.log(x + 11.0), np.arccos(x / 10.0), a @ x[:8], a.T @ a)
+    return hashlib.sha256(b"".join(np.ascontiguousarray(p).tobytes() for p in parts)).hexdigest()[:16]
+
+
+def reference_for(name: str) -> Path:
+    """The reference of platform ``name``, or the first one (:data:`REFERENCE`) if it has none."""
+    keyed = DATA / f"regression-{name}.npz"
+    return keyed if keyed.exists() else REFERENCE
 
 
 def _digest(values: np.ndarray) -> np.ndarray:
@@ -98,6 +119,6 @@ if __name__ == "__main__":
 
     with tempfile.TemporaryDirectory() as tmp:
         numbers = outputs(Path(tmp))
-    REFERENCE.parent.mkdir(exist_ok=True)
-    np.savez_compressed(REFERENCE, **numbers)
-    print(f"{REFERENCE}: {len(numbers)} arrays", file=sys.stderr)
+    path = DATA / f"regression-{platform()}.npz"
+    np.savez_compressed(path, **numbers)
+    print(f"{path}: {len(numbers)} arrays", file=sys.stderr)
