@@ -29,6 +29,8 @@ BLOCK = 256  # pixels per vectorised block
 FAR = 1e300  # bin coordinate given to pixels that enter no bin (zero gradient, invalid value)
 
 _jit = numba.njit(nogil=True, cache=True, error_model="numpy")
+_inline = numba.njit(nogil=True, cache=True, error_model="numpy", inline="always")  # typed in its caller: no compile of its own
+# (not for _first_bin and _thresholds_below: inlined, the rarely taken walks made the α + D loop 2x slower)
 
 
 @numba.njit(nogil=True, cache=True)
@@ -99,14 +101,15 @@ def gather_scaled(values, rows, factor, out):
         out[i] = np.float64(values[rows[i]]) * factor
 
 
-@_jit
+@_inline
 def masked_moments(u, runs):
     """Mean and std (ddof 0) of ``u`` over the pixel runs ``(nrun, 2)``, in one float64 pass
     on values shifted by the first one (no cancellation for fields whose offset exceeds their
     std)."""
     shift = np.float64(u[runs[0, 0]])
-    s = np.zeros(BLOCK)
-    s2 = np.zeros(BLOCK)
+    s, s2 = np.empty(BLOCK), np.empty(BLOCK)
+    for j in range(BLOCK):
+        s[j] = s2[j] = 0.0
     n = 0
     for r in range(runs.shape[0]):
         stop = runs[r, 1]
@@ -261,20 +264,20 @@ def fused_map_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, tenso
     xs, ta, tb, tc = np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK)
     values, tk = np.empty(BLOCK), np.empty(BLOCK)
     guess = np.empty(BLOCK, np.uint64)  # unsigned indices: no negative-index wraparound code
-    d = np.zeros((6, BLOCK))  # D terms: partial sums per block position, or (local) the block's own terms
+    d = np.empty((6, BLOCK))  # D terms: partial sums per block position, or (local) the block's own terms
     dxx, dyy, dzz, dxy, dxz, dyz = d[0], d[1], d[2], d[3], d[4], d[5]
     npatch = 1 if local is None else local[2].shape[1]
     # per patch (one without local) and bin: the three W1 sums, the pixel count, the transported
     # traceless part (local) and Σ κ|∇u|, in rows of one 64-byte line; the last row of each patch
     # takes pixels in no bin. below[p, k]: pixels with exactly k thresholds ≤ x
-    sums = np.zeros((npatch, nnu + 1, 8))
-    below = np.zeros((npatch, nnu + 1), np.int64)
+    sums = np.empty((npatch, nnu + 1, 8))
+    below = np.empty((npatch, nnu + 1), np.int64)
     p, q, uq = np.uint64(0), 0.0, 0.0
     one, two, spare = np.uint64(1), np.uint64(2), np.uint64(nnu)
     transported, curved = local is not None, curvature is not None
     if local is not None:
         patch_of, rotation = local[0], local[1]
-        ld = np.zeros((npatch, 6))
+        ld = np.empty((npatch, 6))
     cos_phi, sin_phi = azimuth[0], azimuth[1]
     for sim in range(maps.shape[0]):
         u, u_theta, u_phi = maps[sim, 0], maps[sim, 1], maps[sim, 2]
@@ -343,7 +346,7 @@ def fused_map_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, tenso
                         tk[j] = (2.0 * gt * gp * h12 - gt * gt * h22 - gp * gp * h11) * (inv * inv)
                     x = x if (g2 > 0.0 and abs(x) < FAR) else FAR
                     xs[j] = x
-                    guess[j] = min(max(int(math.floor(min(max((x - start) * inv_step, -1.0), float(nnu)))) + 1, 0), nnu)
+                    guess[j] = min(max(math.floor(min(max((x - start) * inv_step, -1.0), float(nnu))) + 1, 0), nnu)
                 for j in range(m):
                     x, i = xs[j], guess[j]
                     if local is not None:
