@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import ctypes
 import gc
 import math
 import os
@@ -470,16 +471,36 @@ _positive = _number(int, low=1)
 GC_THRESHOLD = 50_000
 """Allocations between two collections of the youngest generation in the program (default 700)."""
 
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+"""glibc's ``mallopt`` parameters (malloc.h)."""
+
+HEAP_LIMIT = 64 << 20
+"""Bytes up to which the program's allocations come from glibc's heap, and freed memory it
+keeps there (glibc's own adaptive limit stops at 32 MB; a map store chunk of 16 Nside-128
+sims is 37.7 MB)."""
+
+
+def _reuse_freed_memory() -> None:
+    """On glibc, allocations up to :data:`HEAP_LIMIT` reuse freed heap memory instead of fresh
+    pages, whose first touches cost most of reading a chunk file above 32 MB (0.9 against
+    0.06–0.12 ms/MB below). Elsewhere nothing changes."""
+    mallopt = getattr(ctypes.CDLL(None), "mallopt", None)
+    if mallopt is not None:
+        mallopt(M_MMAP_THRESHOLD, HEAP_LIMIT)
+        mallopt(M_TRIM_THRESHOLD, HEAP_LIMIT)
+
 
 def main(argv: list[str] | None = None) -> int:
     """Run a command; a failure is one line on stderr (exit 2), an interrupt exit 130.
 
     Run as the program (``argv`` None), the process collects garbage less often (start-up
     creates some 200,000 long-lived objects, which the default thresholds traverse again and
-    again: 0.3 s) and spares the objects it leaves at exit the collections of the
-    interpreter's shutdown (0.5–1 s after a measure)."""
+    again: 0.3 s), spares the objects it leaves at exit the collections of the
+    interpreter's shutdown (0.5–1 s after a measure) and reuses freed memory
+    (:func:`_reuse_freed_memory`)."""
     if argv is None:
         gc.set_threshold(GC_THRESHOLD, 10, 10)
+        _reuse_freed_memory()
     try:
         return _command(argv)
     finally:

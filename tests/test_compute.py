@@ -1,5 +1,7 @@
 """Schedulers, run configurations and the simulate / measure commands."""
 
+import platform
+import subprocess
 import sys
 import time
 
@@ -147,3 +149,32 @@ def test_a_step_whose_workers_all_leave_or_pause_stops_saying_so(monkeypatch, ho
                                                    "rerun to resume$"):
                 list(results)
             assert time.monotonic() - start < 10
+
+
+HEAP = """
+import ctypes, sys
+from ensemble import cli
+class Info(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in
+                ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
+libc = ctypes.CDLL(None)
+libc.mallinfo2.restype = Info
+if sys.argv[1] == "tuned":
+    cli._reuse_freed_memory()
+for _ in range(2):
+    block = bytearray(40 << 20)  # a chunk file of 16 Nside-128 sims, as zarr reads it
+    print(libc.mallinfo2().hblkhd >= 40 << 20, end=" ")
+    del block
+print(libc.mallinfo2().arena >= 40 << 20)
+"""
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's allocator")
+def test_the_program_reads_large_chunks_into_reused_memory():
+    """Run as the program, a 40 MB block comes from the heap and stays there once freed (the
+    next one reuses its pages); by default glibc maps every such block afresh."""
+    def run(mode):
+        return subprocess.run([sys.executable, "-c", HEAP, mode], capture_output=True, text=True, check=True).stdout.split()
+
+    assert run("default") == ["True", "True", "False"]
+    assert run("tuned") == ["False", "False", "True"]
