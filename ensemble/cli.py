@@ -483,7 +483,10 @@ sims is 37.7 MB)."""
 def _reuse_freed_memory() -> None:
     """On glibc, allocations up to :data:`HEAP_LIMIT` reuse freed heap memory instead of fresh
     pages, whose first touches cost most of reading a chunk file above 32 MB (0.9 against
-    0.06–0.12 ms/MB below). Elsewhere nothing changes."""
+    0.06–0.12 ms/MB below). Elsewhere (not Linux, or a C library without ``mallopt``) nothing
+    changes."""
+    if not sys.platform.startswith("linux"):
+        return  # (ctypes.CDLL(None), the process's own symbols, is POSIX; macOS has no mallopt)
     mallopt = getattr(ctypes.CDLL(None), "mallopt", None)
     if mallopt is not None:
         mallopt(M_MMAP_THRESHOLD, HEAP_LIMIT)

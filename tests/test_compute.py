@@ -178,3 +178,13 @@ def test_the_program_reads_large_chunks_into_reused_memory():
 
     assert run("default") == ["True", "True", "False"]
     assert run("tuned") == ["False", "False", "True"]
+
+
+def test_the_heap_setting_is_skipped_off_linux(monkeypatch):
+    """Off Linux the program loads no C library for it (Windows has no ``CDLL(None)``)."""
+    def no_library(name):
+        raise TypeError("no process-wide symbol table here")
+
+    monkeypatch.setattr(cli.sys, "platform", "win32")
+    monkeypatch.setattr(cli.ctypes, "CDLL", no_library)
+    cli._reuse_freed_memory()
