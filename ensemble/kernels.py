@@ -156,20 +156,22 @@ def _thresholds_below(x, nu, guess):
     return n
 
 
+MARGIN = 1e-9  # bins: a pixel this far from the edges and the centre of its bin is placed by its bin coordinate alone
+
+
 @numba.njit(nogil=True, cache=True, inline="always")
-def _add_pixel(sums, p, i, a, b, c, k, q, u, transported, curved):
-    """Add one pixel's W1 terms (a, b, c) and a count of 1 to row i of patch p of ``sums
-    (npatch, nbin, 8)`` (columns 0-3) and, when asked, its transported traceless part (q, u;
-    columns 4-5) and κ|∇u| (column 6)."""
-    sums[p, i, 0] += a
-    sums[p, i, 1] += b
-    sums[p, i, 2] += c
-    sums[p, i, 3] += 1.0
-    if transported:
-        sums[p, i, 4] += q
-        sums[p, i, 5] += u
-    if curved:
-        sums[p, i, 6] += k
+def _uniform(nu, dnu):
+    """Whether bins of centres ``nu`` (increasing) and width dnu tile an interval evenly, to
+    1e-12 of a bin: then a pixel :data:`MARGIN` away from the edges and the centre of the bin
+    its coordinate points to lies in that bin and in no other, on the side of the centre that
+    the coordinate says (the rounding of the coordinate and of ν is below 1e-12 of a bin)."""
+    if nu.size < 2:
+        return False
+    step = (nu[-1] - nu[0]) / (nu.size - 1)
+    even = abs(dnu - step) <= 1e-12 * step
+    for i in range(nu.size):
+        even &= abs(nu[i] - (nu[0] + i * step)) <= 1e-12 * step
+    return even
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
@@ -246,10 +248,13 @@ def fused_map_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, tenso
     over the patches. Each optional output is compiled in only when given (numba prunes the
     branches on None); the loop over the maps is compiled in, so that a batch is one call.
 
-    The bin of a pixel is guessed from its rescaled value x, then checked against ν exactly as
-    the bin reads (``-Δν/2 <= x - ν_i < Δν/2``); a pixel whose guess is wrong or that may lie
-    in more than one bin (rounding at an edge, uneven or overlapping bins) walks the thresholds.
-    The count of thresholds ν_i ≤ x starts from the same guess and walks.
+    The bin of a pixel is guessed from its rescaled value x (its bin coordinate). On even bins
+    (:func:`_uniform`) a pixel whose coordinate lies :data:`MARGIN` away from the edges and the
+    centre of the bin is placed by it; any other pixel is checked against ν exactly as the bin
+    reads (``-Δν/2 <= x - ν_i < Δν/2``), and one whose guess is wrong or that may lie in more
+    than one bin (rounding at an edge, uneven or overlapping bins) walks the thresholds. The
+    count of thresholds ν_i ≤ x comes from the same placement, or starts from the guess and
+    walks.
     """
     half = 0.5 * dnu
     nnu = nu.size
@@ -264,6 +269,9 @@ def fused_map_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, tenso
     xs, ta, tb, tc = np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK)
     values, tk = np.empty(BLOCK), np.empty(BLOCK)
     guess = np.empty(BLOCK, np.uint64)  # unsigned indices: no negative-index wraparound code
+    side = np.empty(BLOCK, np.uint8)  # 1 or 2: x lies in bin guess, below or above its centre; 0: check
+    even = _uniform(nu, dnu)
+    last = nnu - 1.0
     d = np.empty((6, BLOCK))  # D terms: partial sums per block position, or (local) the block's own terms
     dxx, dyy, dzz, dxy, dxz, dyz = d[0], d[1], d[2], d[3], d[4], d[5]
     npatch = 1 if local is None else local[2].shape[1]
@@ -272,15 +280,17 @@ def fused_map_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, tenso
     # takes pixels in no bin. below[p, k]: pixels with exactly k thresholds ≤ x
     sums = np.empty((npatch, nnu + 1, 8))
     below = np.empty((npatch, nnu + 1), np.int64)
-    p, q, uq = np.uint64(0), 0.0, 0.0
+    p, q, uq, nbelow = np.uint64(0), 0.0, 0.0, np.uint64(0)
     one, two, spare = np.uint64(1), np.uint64(2), np.uint64(nnu)
-    transported, curved = local is not None, curvature is not None
     if local is not None:
         patch_of, rotation = local[0], local[1]
+        cos_2b, sin_2b = rotation[0], rotation[1]
         ld = np.empty((npatch, 6))
     cos_phi, sin_phi = azimuth[0], azimuth[1]
     for sim in range(maps.shape[0]):
         u, u_theta, u_phi = maps[sim, 0], maps[sim, 1], maps[sim, 2]
+        if second is not None:
+            u11, u22, u12 = second[sim, 3], second[sim, 4], second[sim, 5]
         mean, std = masked_moments(u, runs)
         inv_std = 1.0 / std
         d.fill(0.0)
@@ -295,22 +305,18 @@ def fused_map_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, tenso
             stop = runs[r, 1]
             for first in range(runs[r, 0], stop, BLOCK):
                 m = min(BLOCK, stop - first)
-                ub, thb, phb = u[first:first + m], u_theta[first:first + m], u_phi[first:first + m]
-                cb, sb, wb = cos_phi[k:k + m], sin_phi[k:k + m], weights[k:k + m]
-                if local is not None:
-                    pb, c2b, s2b = patch_of[k:k + m], rotation[0, k:k + m], rotation[1, k:k + m]
-                k += m
-                if second is not None:
-                    s11, s22 = second[sim, 3, first:first + m], second[sim, 4, first:first + m]
-                    s12 = second[sim, 5, first:first + m]
+                # unsigned offsets of the block's map pixels and unmasked pixels: no views of the
+                # block (two atomic reference counts each) and no negative-index code (no vectors)
+                at, kat = np.uint64(first), np.uint64(k)
                 for j in range(m):
-                    x = np.float64(ub[j])
-                    gt = np.float64(thb[j])
-                    gp = np.float64(phb[j])
+                    jm, jk = at + np.uint64(j), kat + np.uint64(j)
+                    x = np.float64(u[jm])
+                    gt = np.float64(u_theta[jm])
+                    gp = np.float64(u_phi[jm])
                     nbad += not (abs(x) < BAD_LIMIT and abs(gt) < BAD_LIMIT and abs(gp) < BAD_LIMIT)
                     # D tensor: g = gt e_θ + gp e_φ, e_θ = (cosθ cosφ, cosθ sinφ, −sinθ),
                     # e_φ = (−sinφ, cosφ, 0)
-                    c, s, w = cb[j], sb[j], wb[j]
+                    c, s, w = cos_phi[jk], sin_phi[jk], weights[jk]
                     gx = gt * ct * c - gp * s
                     gy = gt * ct * s + gp * c
                     gz = -gt * st
@@ -339,41 +345,59 @@ def fused_map_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, tenso
                     if above is not None:
                         values[j] = x
                     if second is not None:
-                        h11 = np.float64(s11[j])
-                        h22 = np.float64(s22[j])
-                        h12 = np.float64(s12[j])
+                        h11 = np.float64(u11[jm])
+                        h22 = np.float64(u22[jm])
+                        h12 = np.float64(u12[jm])
                         nbad += not (abs(h11) < BAD_LIMIT and abs(h22) < BAD_LIMIT and abs(h12) < BAD_LIMIT)
                         tk[j] = (2.0 * gt * gp * h12 - gt * gt * h22 - gp * gp * h11) * (inv * inv)
                     x = x if (g2 > 0.0 and abs(x) < FAR) else FAR
                     xs[j] = x
-                    guess[j] = min(max(math.floor(min(max((x - start) * inv_step, -1.0), float(nnu))) + 1, 0), nnu)
+                    y = min(max((x - start) * inv_step, -1.0), float(nnu))  # bin coordinate
+                    floor = math.floor(y)
+                    guess[j] = min(max(floor + 1, 0), nnu)
+                    f = abs(y - floor - 0.5)
+                    sure = even & (y < last) & (f > MARGIN) & (f < 0.5 - MARGIN)
+                    side[j] = (1 + (y - floor > 0.5)) if sure else 0
                 for j in range(m):
                     x, i = xs[j], guess[j]
                     if local is not None:
-                        p = np.uint64(pb[j])
+                        jk = kat + np.uint64(j)
+                        p = np.uint64(patch_of[jk])
                         re, im = ta[j] - tb[j], -2.0 * tc[j]  # e^{-2iβ} ((a − b) − 2ic)
-                        q, uq = re * c2b[j] + im * s2b[j], im * c2b[j] - re * s2b[j]
-                    if x - padded[i] >= half and x - padded[i + one] < half and x - padded[i + two] < -half:
-                        # the guess is right and x lies in bin i or in none (the spare last row)
-                        row = i if x - padded[i + one] >= -half else spare
-                        _add_pixel(sums, p, row, ta[j], tb[j], tc[j], tk[j] if curved else 0.0, q, uq, transported,
-                                   curved)
+                        c2, s2 = cos_2b[jk], sin_2b[jk]
+                        q, uq = re * c2 + im * s2, im * c2 - re * s2
+                    if side[j]:  # x lies in bin i, away from its edges and centre
+                        row, rows = i, one
                         if above is not None:
-                            # ν_(i-1) < x < ν_(i+1): i or i + 1 thresholds are ≤ x
-                            if values[j] == x:
-                                below[p, i + np.uint64(x >= padded[i + one])] += 1
-                            else:
-                                below[p, _thresholds_below(values[j], nu, np.int64(i))] += 1
-                        continue
+                            nbelow = i + np.uint64(side[j] - 1)
+                    elif x - padded[i] >= half and x - padded[i + one] < half and x - padded[i + two] < -half:
+                        # the guess is right and x lies in bin i or in none (the spare last row)
+                        row, rows = (i if x - padded[i + one] >= -half else spare), one
+                        if above is not None:  # ν_(i-1) < x < ν_(i+1): i or i + 1 thresholds are ≤ x
+                            nbelow = (i + np.uint64(x >= padded[i + one]) if values[j] == x else
+                                      np.uint64(_thresholds_below(values[j], nu, np.int64(i))))
+                    else:  # the bins that hold x, from the first that can
+                        row = np.uint64(_first_bin(x, nu, half, np.int64(i)))
+                        rows = np.uint64(0)
+                        while row + rows < spare and x - nu[row + rows] >= -half:
+                            rows += one
+                        if above is not None:
+                            nbelow = np.uint64(_thresholds_below(values[j], nu, np.int64(i)))
+                    for b in range(row, row + rows):
+                        sums[p, b, 0] += ta[j]
+                        sums[p, b, 1] += tb[j]
+                        sums[p, b, 2] += tc[j]
+                        sums[p, b, 3] += 1.0
+                        if local is not None:  # the transported traceless part
+                            sums[p, b, 4] += q
+                            sums[p, b, 5] += uq
+                        if curvature is not None:
+                            sums[p, b, 6] += tk[j]
                     if above is not None:
-                        below[p, _thresholds_below(values[j], nu, np.int64(i))] += 1
-                    b = _first_bin(x, nu, half, np.int64(i))
-                    while b < nnu and x - nu[b] >= -half:
-                        _add_pixel(sums, p, b, ta[j], tb[j], tc[j], tk[j] if curved else 0.0, q, uq, transported,
-                                   curved)
-                        b += 1
+                        below[p, nbelow] += 1
                 if local is not None:  # D per patch: consecutive pixels mostly share one
-                    _add_d(ld, pb, d, m)
+                    _add_d(ld, patch_of[k:k + m], d, m)
+                k += m
         norm = domega / (16.0 * np.pi * dnu) * inv_std
         knorm = domega / dnu * inv_std
         if local is not None:  # per patch; the global sums are the patches' sums

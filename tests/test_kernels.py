@@ -66,6 +66,36 @@ def assert_equals_reference(maps, mask, nu, dnu):
     np.testing.assert_allclose(float(ds.D), ref["D"], rtol=1e-10)
 
 
+@pytest.mark.parametrize("functionals", [0, 1])
+def test_pixels_at_bin_edges_and_centres_are_placed_exactly(functionals):
+    """On even bins most pixels are placed by their bin coordinate alone; pixels within 1e-12 to
+    1e-8 of a bin (and 1-2 ulp) of the edges and centres must still land in the bins, and count
+    among the thresholds below them, that the exact comparisons say."""
+    nside, nu = 64, np.linspace(-2.0, 2.0, 33)
+    dnu = nu[1] - nu[0]
+    assert kernels._uniform(nu, dnu) and not kernels._uniform(nu, 0.99 * dnu)
+    rng = np.random.default_rng(5)
+    maps = rng.standard_normal((1, 3, sphere.nside_to_npix(nside)))
+    marks = np.concatenate([nu - dnu / 2, nu, nu + dnu / 2])  # every edge and centre
+    nudges = dnu * np.array([0.0, 1e-12, -1e-12, 1e-10, -1e-10, 1e-9, -1e-9, 2e-9, -2e-9, 1e-8, -1e-8])
+    near = (marks[:, None] + nudges).ravel()
+    near = np.concatenate([near, *(np.nextafter(near, s * np.inf) for s in (1, -1)),
+                           np.nextafter(np.nextafter(near, np.inf), np.inf)])
+    at = rng.choice(maps.shape[-1], near.size, replace=False)
+    footprint = masks.Footprint.full_sky(nside)
+    args = statistics.kernel_arguments(footprint, statistics.Thresholds(tuple(nu), dnu))
+    for _ in range(25):  # the map's mean and std move with the placed values: converge to them
+        moments = kernels.fused_batch_tensors(maps, *args, functionals)[3][0]
+        maps[0, 0, at] = moments[0] + near * moments[1]
+    _, counts, _, moments, above, *_ = kernels.fused_batch_tensors(maps, *args, functionals)
+    x = (maps[0, 0] - moments[0, 0]) * (1.0 / moments[0, 1])  # as the kernel rescales
+    assert np.sum(np.abs(x[at] - near) < 1e-13) > 0.9 * near.size
+    offset = x[:, None] - nu
+    np.testing.assert_array_equal(counts[0], np.sum((offset >= -dnu / 2) & (offset < dnu / 2), axis=0))
+    if functionals:
+        np.testing.assert_array_equal(above[0], np.sum(x[:, None] >= nu, axis=0))
+
+
 @settings(max_examples=10, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), method=st.sampled_from(["exponential", "least-squares"]))
 def test_weighted_d_tensor_equals_reference(seed, method):
