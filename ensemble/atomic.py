@@ -1,14 +1,45 @@
 """Files written whole: each is written to a temporary file in its folder, then renamed into
 place (``os.replace``), so that a file that exists is complete (a full disk or a kill leaves
-the old file, or none)."""
+the old file, or none). The temporary names the host and process that writes it, so that the
+next write of the file removes what killed writers on the same host left."""
 
 from __future__ import annotations
 
 import os
+import socket
 import uuid
 from contextlib import contextmanager
 from pathlib import Path
 from typing import BinaryIO, Iterator
+
+HOST = socket.gethostname().replace("/", "_")
+
+
+def _temporaries(path: Path) -> str:
+    """The glob pattern of the temporaries of ``path`` written on this host."""
+    return f".{path.name}.tmp-{HOST}-*"
+
+
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` exists (POSIX; elsewhere every process is taken to exist)."""
+    if os.name != "posix":
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # exists, owned by another user
+        return True
+    return True
+
+
+def _sweep(path: Path) -> None:
+    """Remove the temporaries of ``path`` that writers on this host, now gone, left."""
+    prefix = len(_temporaries(path)) - 1
+    for tmp in path.parent.glob(_temporaries(path)):
+        pid = tmp.name[prefix:].split("-", 1)[0]
+        if pid.isdigit() and not _alive(int(pid)):
+            tmp.unlink(missing_ok=True)
 
 
 @contextmanager
@@ -17,8 +48,9 @@ def replacing(path) -> Iterator[BinaryIO]:
     permissions of a new file; the temporary is removed on error). A file-system error is
     raised again naming ``path``."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    tmp = path.with_name(f".{path.name}.tmp-{HOST}-{os.getpid()}-{uuid.uuid4().hex[:8]}")
     try:
+        _sweep(path)
         with open(tmp, "xb") as f:
             yield f
         os.replace(tmp, path)

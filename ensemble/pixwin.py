@@ -70,20 +70,20 @@ If ``datapath`` is given, the windows are read from ``pixel_window_nXXXX.fits``
 there instead (same layout as healpy-data: HDU 1 with TEMPERATURE, POLARIZATION).
 Computed windows are cached in memory (``functools.lru_cache``) and on disk under
 ``$ENSEMBLE_CACHE`` (default ``~/.cache/ensemble``) as ``.npz``, written atomically
-(temporary file + ``os.replace``); disk-cache failures are ignored.
+(:func:`ensemble.atomic.replacing`); disk-cache failures are ignored.
 """
 
 from __future__ import annotations
 
 import math
 import os
-import tempfile
 from functools import lru_cache
 from pathlib import Path
 
 import numba
 import numpy as np
 
+from . import atomic
 from .conventions import default_lmax
 
 __all__ = ["pixel_window"]
@@ -319,14 +319,8 @@ def _disk_load(path: Path, lmax: int):
 def _disk_save(path: Path, wt: np.ndarray, wp: np.ndarray) -> None:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, T=wt, P=wp)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        with atomic.replacing(path) as f:
+            np.savez(f, T=wt, P=wp)
     except OSError:
         pass
 

@@ -239,6 +239,27 @@ def test_results_path_that_is_a_file(tmp_path, capsys):
     assert len(err.splitlines()) == 1 and "results.zarr" in err, err
 
 
+def test_the_next_write_of_a_file_removes_what_a_killed_writer_left(tmp_path):
+    """A writer killed by SIGKILL halfway through a file leaves its temporary; the next write of
+    the file removes it, but not the temporary of a live writer or of a writer on another host."""
+    from ensemble import atomic
+
+    target = tmp_path / "report.html"
+    code = ("import os, signal, sys\nfrom ensemble import atomic\n"
+            "with atomic.replacing(sys.argv[1]) as f:\n    f.write(b'half')\n    f.flush()\n"
+            "    os.kill(os.getpid(), signal.SIGKILL)\n")
+    assert subprocess.run([sys.executable, "-c", code, str(target)]).returncode == -signal.SIGKILL
+    left = list(tmp_path.glob(".report.html.tmp-*"))
+    assert len(left) == 1 and left[0].read_bytes() == b"half" and not target.exists()
+    live = tmp_path / f".report.html.tmp-{atomic.HOST}-{os.getpid()}-00000000"
+    elsewhere = tmp_path / f".report.html.tmp-{atomic.HOST}x-1-00000000"
+    for other in (live, elsewhere):
+        other.write_bytes(b"being written")
+    atomic.write_text(target, "whole")
+    assert target.read_text() == "whole"
+    assert sorted(tmp_path.glob(".report.html.tmp-*")) == sorted([live, elsewhere])
+
+
 def test_ctrl_c_is_one_line_and_the_rerun_resumes(tmp_path, reference):
     folder = tmp_path
     config = write_config(folder)
