@@ -33,9 +33,11 @@ def random_case(seed, nside, keep, n_nu, dnu, lo, step, uneven=False):
     step=st.floats(0.01, 0.5),
     dtype=st.sampled_from([np.float32, np.float64]),
     uneven=st.booleans(),
+    tiled=st.booleans(),
 )
-def test_fused_kernel_equals_per_threshold_reference(seed, nside, keep, n_nu, dnu, lo, step, dtype, uneven):
-    maps, mask, nu, dnu = random_case(seed, nside, keep, n_nu, dnu, lo, step, uneven)
+def test_fused_kernel_equals_per_threshold_reference(seed, nside, keep, n_nu, dnu, lo, step, dtype, uneven, tiled):
+    """tiled: bins as wide as their spacing (even ones are placed by their bin coordinate)."""
+    maps, mask, nu, dnu = random_case(seed, nside, keep, n_nu, step if tiled else dnu, lo, step, uneven)
     assert_equals_reference(maps.astype(dtype), mask, nu, dnu)
 
 
@@ -64,6 +66,34 @@ def assert_equals_reference(maps, mask, nu, dnu):
     np.testing.assert_allclose(ds.alpha.values, ref["alpha"], rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(ds.M.values, ref["M"], rtol=1e-10, atol=1e-10 * np.abs(ref["M"]).max())
     np.testing.assert_allclose(float(ds.D), ref["D"], rtol=1e-10)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), nside=st.sampled_from([8, 16, 32]), n_nu=st.integers(2, 60),
+       step=st.floats(0.01, 0.5), lo=st.floats(-3.0, 0.5), tiled=st.booleans(), quantised=st.booleans(),
+       dtype=st.sampled_from([np.float32, np.float64]))
+def test_placement_equals_exact_comparisons(seed, nside, n_nu, step, lo, tiled, quantised, dtype):
+    """Bin counts and thresholds below each pixel, from the kernel's own rescaled values, equal
+    the exact comparisons: on tiled bins (placed by the bin coordinate) or narrower ones, on
+    values quantised to eighths (exact ties with edges and centres) or not."""
+    rng = np.random.default_rng(seed)
+    npix = sphere.nside_to_npix(nside)
+    maps = rng.standard_normal((1, 3, npix)) * np.array([1.0, 3.0, 2.0])[:, None] + rng.normal(0.0, 3.0)
+    if quantised:
+        maps[0, 0] = np.round(maps[0, 0] * 8) / 8
+    maps = maps.astype(dtype)
+    mask = rng.random(npix) < 0.8
+    mask[0] = True
+    nu, dnu = lo + step * np.arange(n_nu), step if tiled else 0.7 * step
+    footprint = masks.Footprint(mask, weights_method="uniform")
+    args = statistics.kernel_arguments(footprint, statistics.Thresholds(tuple(nu), dnu))
+    _, counts, _, moments, above, *_ = kernels.fused_batch_tensors(maps, *args, 1)
+    u, gt, gp = (np.asarray(m, np.float64)[footprint.pixels] for m in maps[0])
+    x = (u - moments[0, 0]) * (1.0 / moments[0, 1])  # as the kernel rescales
+    offset = x[:, None] - nu
+    inside = (offset >= -dnu / 2) & (offset < dnu / 2) & (np.hypot(gt, gp) > 0)[:, None]
+    np.testing.assert_array_equal(counts[0], inside.sum(axis=0))
+    np.testing.assert_array_equal(above[0], np.sum(x[:, None] >= nu, axis=0))
 
 
 @pytest.mark.parametrize("functionals", [0, 1])

@@ -57,12 +57,13 @@ def assert_functionals_equal_reference(maps, mask, nu, dnu):
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), nside=st.sampled_from([4, 8, 16]), keep=st.floats(0.2, 1.0),
        n_nu=st.integers(1, 30), dnu=st.floats(0.05, 1.0), lo=st.floats(-2.0, 0.0), step=st.floats(0.05, 0.4),
-       uneven=st.booleans(), dtype=st.sampled_from([np.float32, np.float64]))
-def test_functionals_equal_per_threshold_reference(seed, nside, keep, n_nu, dnu, lo, step, uneven, dtype):
+       uneven=st.booleans(), dtype=st.sampled_from([np.float32, np.float64]), tiled=st.booleans())
+def test_functionals_equal_per_threshold_reference(seed, nside, keep, n_nu, dnu, lo, step, uneven, dtype, tiled):
+    """tiled: bins as wide as their spacing (even ones are placed by their bin coordinate)."""
     maps, mask = random_maps(seed, nside, keep)
     steps = step * (np.random.default_rng(seed).uniform(0.2, 1.8, n_nu) if uneven else np.ones(n_nu))
     nu = lo + np.concatenate([[0.0], np.cumsum(steps[1:])])
-    assert_functionals_equal_reference(maps.astype(dtype), mask, nu, dnu)
+    assert_functionals_equal_reference(maps.astype(dtype), mask, nu, step if tiled else dnu)
 
 
 @pytest.mark.parametrize("keep", [1.0, 0.8])
