@@ -160,7 +160,7 @@ MARGIN = 1e-9  # bins: a pixel this far from the edges and the centre of its bin
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
-def _uniform(nu, dnu):
+def _evenly_tiled(nu, dnu):
     """Whether bins of centres ``nu`` (increasing) and width dnu tile an interval evenly, to
     1e-12 of a bin: then a pixel :data:`MARGIN` away from the edges and the centre of the bin
     its coordinate points to lies in that bin and in no other, on the side of the centre that
@@ -168,10 +168,10 @@ def _uniform(nu, dnu):
     if nu.size < 2:
         return False
     step = (nu[-1] - nu[0]) / (nu.size - 1)
-    even = abs(dnu - step) <= 1e-12 * step
+    tiled = abs(dnu - step) <= 1e-12 * step
     for i in range(nu.size):
-        even &= abs(nu[i] - (nu[0] + i * step)) <= 1e-12 * step
-    return even
+        tiled &= abs(nu[i] - (nu[0] + i * step)) <= 1e-12 * step
+    return tiled
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
@@ -248,9 +248,9 @@ def fused_map_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, tenso
     over the patches. Each optional output is compiled in only when given (numba prunes the
     branches on None); the loop over the maps is compiled in, so that a batch is one call.
 
-    The bin of a pixel is guessed from its rescaled value x (its bin coordinate). On even bins
-    (:func:`_uniform`) a pixel whose coordinate lies :data:`MARGIN` away from the edges and the
-    centre of the bin is placed by it; any other pixel is checked against ν exactly as the bin
+    The bin of a pixel is guessed from its rescaled value x (its bin coordinate). On bins that
+    tile an interval evenly (:func:`_evenly_tiled`), a pixel whose coordinate lies :data:`MARGIN`
+    away from the edges and the centre of the bin is placed by it; any other pixel is checked against ν exactly as the bin
     reads (``-Δν/2 <= x - ν_i < Δν/2``), and one whose guess is wrong or that may lie in more
     than one bin (rounding at an edge, uneven or overlapping bins) walks the thresholds. The
     count of thresholds ν_i ≤ x comes from the same placement, or starts from the guess and
@@ -270,7 +270,7 @@ def fused_map_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, tenso
     values, tk = np.empty(BLOCK), np.empty(BLOCK)
     guess = np.empty(BLOCK, np.uint64)  # unsigned indices: no negative-index wraparound code
     side = np.empty(BLOCK, np.uint8)  # 1 or 2: x lies in bin guess, below or above its centre; 0: check
-    even = _uniform(nu, dnu)
+    tiled = _evenly_tiled(nu, dnu)
     last = nnu - 1.0
     d = np.empty((6, BLOCK))  # D terms: partial sums per block position, or (local) the block's own terms
     dxx, dyy, dzz, dxy, dxz, dyz = d[0], d[1], d[2], d[3], d[4], d[5]
@@ -283,8 +283,7 @@ def fused_map_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, tenso
     p, q, uq, nbelow = np.uint64(0), 0.0, 0.0, np.uint64(0)
     one, two, spare = np.uint64(1), np.uint64(2), np.uint64(nnu)
     if local is not None:
-        patch_of, rotation = local[0], local[1]
-        cos_2b, sin_2b = rotation[0], rotation[1]
+        patch_of, cos_2b, sin_2b = local[0], local[1][0], local[1][1]
         ld = np.empty((npatch, 6))
     cos_phi, sin_phi = azimuth[0], azimuth[1]
     for sim in range(maps.shape[0]):
@@ -356,7 +355,7 @@ def fused_map_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, tenso
                     floor = math.floor(y)
                     guess[j] = min(max(floor + 1, 0), nnu)
                     f = abs(y - floor - 0.5)
-                    sure = even & (y < last) & (f > MARGIN) & (f < 0.5 - MARGIN)
+                    sure = tiled & (y < last) & (f > MARGIN) & (f < 0.5 - MARGIN)
                     side[j] = (1 + (y - floor > 0.5)) if sure else 0
                 for j in range(m):
                     x, i = xs[j], guess[j]

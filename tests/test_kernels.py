@@ -36,7 +36,7 @@ def random_case(seed, nside, keep, n_nu, dnu, lo, step, uneven=False):
     tiled=st.booleans(),
 )
 def test_fused_kernel_equals_per_threshold_reference(seed, nside, keep, n_nu, dnu, lo, step, dtype, uneven, tiled):
-    """tiled: bins as wide as their spacing (even ones are placed by their bin coordinate)."""
+    """tiled: bins as wide as their spacing (evenly tiled ones are placed by their bin coordinate)."""
     maps, mask, nu, dnu = random_case(seed, nside, keep, n_nu, step if tiled else dnu, lo, step, uneven)
     assert_equals_reference(maps.astype(dtype), mask, nu, dnu)
 
@@ -103,7 +103,7 @@ def test_pixels_at_bin_edges_and_centres_are_placed_exactly(functionals):
     among the thresholds below them, that the exact comparisons say."""
     nside, nu = 64, np.linspace(-2.0, 2.0, 33)
     dnu = nu[1] - nu[0]
-    assert kernels._uniform(nu, dnu) and not kernels._uniform(nu, 0.99 * dnu)
+    assert kernels._evenly_tiled(nu, dnu) and not kernels._evenly_tiled(nu, 0.99 * dnu)
     rng = np.random.default_rng(5)
     maps = rng.standard_normal((1, 3, sphere.nside_to_npix(nside)))
     marks = np.concatenate([nu - dnu / 2, nu, nu + dnu / 2])  # every edge and centre

@@ -59,7 +59,7 @@ def assert_functionals_equal_reference(maps, mask, nu, dnu):
        n_nu=st.integers(1, 30), dnu=st.floats(0.05, 1.0), lo=st.floats(-2.0, 0.0), step=st.floats(0.05, 0.4),
        uneven=st.booleans(), dtype=st.sampled_from([np.float32, np.float64]), tiled=st.booleans())
 def test_functionals_equal_per_threshold_reference(seed, nside, keep, n_nu, dnu, lo, step, uneven, dtype, tiled):
-    """tiled: bins as wide as their spacing (even ones are placed by their bin coordinate)."""
+    """tiled: bins as wide as their spacing (evenly tiled ones are placed by their bin coordinate)."""
     maps, mask = random_maps(seed, nside, keep)
     steps = step * (np.random.default_rng(seed).uniform(0.2, 1.8, n_nu) if uneven else np.ones(n_nu))
     nu = lo + np.concatenate([[0.0], np.cumsum(steps[1:])])
