@@ -34,11 +34,13 @@ def _alive(pid: int) -> bool:
 
 
 def _sweep(path: Path) -> None:
-    """Remove the temporaries of ``path`` that writers on this host, now gone, left."""
+    """Remove the temporaries of ``path`` that writers on this host, now gone, left (names that
+    end in exactly ``<pid>-<8 hex digits>`` after this host's: not those of a host whose name
+    extends this one's, such as ``node-12`` beside ``node``)."""
     prefix = len(_temporaries(path)) - 1
     for tmp in path.parent.glob(_temporaries(path)):
-        pid = tmp.name[prefix:].split("-", 1)[0]
-        if pid.isdigit() and not _alive(int(pid)):
+        pid, _, tag = tmp.name[prefix:].partition("-")
+        if pid.isdigit() and len(tag) == 8 and all(c in "0123456789abcdef" for c in tag) and not _alive(int(pid)):
             tmp.unlink(missing_ok=True)
 
 

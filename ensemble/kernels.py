@@ -249,12 +249,12 @@ def fused_map_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, tenso
     branches on None); the loop over the maps is compiled in, so that a batch is one call.
 
     The bin of a pixel is guessed from its rescaled value x (its bin coordinate). On bins that
-    tile an interval evenly (:func:`_evenly_tiled`), a pixel whose coordinate lies :data:`MARGIN`
-    away from the edges and the centre of the bin is placed by it; any other pixel is checked against ν exactly as the bin
-    reads (``-Δν/2 <= x - ν_i < Δν/2``), and one whose guess is wrong or that may lie in more
-    than one bin (rounding at an edge, uneven or overlapping bins) walks the thresholds. The
-    count of thresholds ν_i ≤ x comes from the same placement, or starts from the guess and
-    walks.
+    tile an interval evenly (:func:`_evenly_tiled`), a pixel whose coordinate lies
+    :data:`MARGIN` away from the edges and the centre of the bin is placed by it; any other
+    pixel is checked against ν exactly as the bin reads (``-Δν/2 <= x - ν_i < Δν/2``), and one
+    whose guess is wrong or that may lie in more than one bin (rounding at an edge, uneven or
+    overlapping bins) walks the thresholds. The count of thresholds ν_i ≤ x comes from the same
+    placement, or starts from the guess and walks.
     """
     half = 0.5 * dnu
     nnu = nu.size

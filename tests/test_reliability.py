@@ -241,7 +241,8 @@ def test_results_path_that_is_a_file(tmp_path, capsys):
 
 def test_the_next_write_of_a_file_removes_what_a_killed_writer_left(tmp_path):
     """A writer killed by SIGKILL halfway through a file leaves its temporary; the next write of
-    the file removes it, but not the temporary of a live writer or of a writer on another host."""
+    the file removes it, but not the temporary of a live writer or of a writer on another host
+    (one whose name extends this host's included)."""
     from ensemble import atomic
 
     target = tmp_path / "report.html"
@@ -252,12 +253,14 @@ def test_the_next_write_of_a_file_removes_what_a_killed_writer_left(tmp_path):
     left = list(tmp_path.glob(".report.html.tmp-*"))
     assert len(left) == 1 and left[0].read_bytes() == b"half" and not target.exists()
     live = tmp_path / f".report.html.tmp-{atomic.HOST}-{os.getpid()}-00000000"
-    elsewhere = tmp_path / f".report.html.tmp-{atomic.HOST}x-1-00000000"
-    for other in (live, elsewhere):
+    dead = left[0].name.split("-")[-2]
+    elsewhere = [tmp_path / f".report.html.tmp-{atomic.HOST}x-{dead}-00000000",
+                 tmp_path / f".report.html.tmp-{atomic.HOST}-{dead}-{dead}-00000000"]  # host "<this>-<n>"
+    for other in (live, *elsewhere):
         other.write_bytes(b"being written")
     atomic.write_text(target, "whole")
     assert target.read_text() == "whole"
-    assert sorted(tmp_path.glob(".report.html.tmp-*")) == sorted([live, elsewhere])
+    assert sorted(tmp_path.glob(".report.html.tmp-*")) == sorted([live, *elsewhere])
 
 
 def test_ctrl_c_is_one_line_and_the_rerun_resumes(tmp_path, reference):
