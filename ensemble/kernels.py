@@ -266,13 +266,17 @@ def fused_map_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, tenso
         padded[i + 1] = nu[i]
     padded[nnu + 1] = np.inf
     padded[nnu + 2] = np.inf
-    xs, ta, tb, tc = np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK)
-    values, tk = np.empty(BLOCK), np.empty(BLOCK)
-    guess = np.empty(BLOCK, np.uint64)  # unsigned indices: no negative-index wraparound code
-    side = np.empty(BLOCK, np.uint8)  # 1 or 2: x lies in bin guess, below or above its centre; 0: check
+    # the per-pixel terms of a block, as rows of one array: LLVM then sees them at fixed distances
+    # and the vectorised loop needs no run-time overlap checks between them (once per block, they
+    # took 10% of the kernel with V0–V2 and patches)
+    scratch = np.empty((12, BLOCK))
+    xs, ta, tb, tc, values, tk = scratch[0], scratch[1], scratch[2], scratch[3], scratch[4], scratch[5]
+    d = scratch[6:]  # D terms: partial sums per block position, or (local) the block's own terms
+    places = np.empty((2, BLOCK), np.uint64)  # unsigned indices: no negative-index wraparound code
+    guess = places[0]
+    side = places[1]  # 1 or 2: x lies in bin guess, below or above its centre; 0: check
     tiled = _evenly_tiled(nu, dnu)
     last = nnu - 1.0
-    d = np.empty((6, BLOCK))  # D terms: partial sums per block position, or (local) the block's own terms
     dxx, dyy, dzz, dxy, dxz, dyz = d[0], d[1], d[2], d[3], d[4], d[5]
     npatch = 1 if local is None else local[2].shape[1]
     # per patch (one without local) and bin: the three W1 sums, the pixel count, the transported
