@@ -102,12 +102,11 @@ def gather_scaled(values, rows, factor, out):
 
 
 @_inline
-def masked_moments(u, runs):
+def masked_moments(u, runs, s, s2):
     """Mean and std (ddof 0) of ``u`` over the pixel runs ``(nrun, 2)``, in one float64 pass
     on values shifted by the first one (no cancellation for fields whose offset exceeds their
-    std)."""
+    std), with the partial sums in ``s, s2 (BLOCK,)``."""
     shift = np.float64(u[runs[0, 0]])
-    s, s2 = np.empty(BLOCK), np.empty(BLOCK)
     for j in range(BLOCK):
         s[j] = s2[j] = 0.0
     n = 0
@@ -221,17 +220,24 @@ def _add_d(ld, patch, d, m):
     _flush(ld, p, total)
 
 
+def workspace(nnu: int, npatch: int = 1) -> tuple:
+    """Arrays of :func:`fused_map_tensors` for nnu thresholds and npatch patches, made here: in
+    the kernel, every shape and dtype of ``np.empty`` (and every ``ndarray.fill``) compiles code
+    of its own (with them, the first compile took 0.3 s longer: 2.9 s against 2.6 s)."""
+    return np.empty(nnu + 3), np.empty((npatch, nnu + 1), np.int64), np.empty((npatch, 6))
+
+
 @_jit
-def fused_map_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, tensor, counts, dtensor, moments,
+def fused_map_tensors(work, maps, runs, ring, azimuth, weights, nu, dnu, domega, tensor, counts, dtensor, moments,
                       above=None, second=None, curvature=None, local=None):
     """Accumulate the CMT and D tensors of each map of a batch (outputs are overwritten) and,
     when asked, the scalar Minkowski sums, over the whole footprint or, with ``local``, per patch.
 
-    maps: (nsim, nf, npix) [u, ∂u/∂θ, (1/sinθ)∂u/∂φ, …] (RING); runs: (nrun, 2) [first,
-    stop) pixel ranges of the unmasked pixels, each within one ring, in increasing order;
-    ring: (nrun, 2) cos θ, sin θ of each run's ring; azimuth: (2, n) cos φ, sin φ of the
-    unmasked pixels; weights: (n,) their D weights; nu: (nnu,) increasing bin centres; dnu:
-    bin width; domega: pixel solid angle (sr). Outputs, per map: tensor (nsim, nnu, 3), counts
+    work: :func:`workspace`; maps: (nsim, nf, npix) [u, ∂u/∂θ, (1/sinθ)∂u/∂φ, …] (RING);
+    runs: (nrun, 2) [first, stop) pixel ranges of the unmasked pixels, each within one ring, in
+    increasing order; ring: (nrun, 2) cos θ, sin θ of each run's ring; azimuth: (2, n) cos φ,
+    sin φ of the unmasked pixels; weights: (n,) their D weights; nu: (nnu,) increasing bin
+    centres; dnu: bin width; domega: pixel solid angle (sr). Outputs, per map: tensor (nsim, nnu, 3), counts
     (nsim, nnu) pixels per bin, dtensor (nsim, 6), moments (nsim, 3): the (mean, std) used to
     rescale the field and the count of NaN, infinite or UNSEEN values among the maps at the
     unmasked pixels (if that count is not 0 or the std is 0, the map's outputs are meaningless
@@ -260,7 +266,8 @@ def fused_map_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, tenso
     nnu = nu.size
     inv_step = (nnu - 1) / (nu[-1] - nu[0]) if nnu > 1 else 0.0
     start = nu[0] + half
-    padded = np.empty(nnu + 3)  # padded[i + 1] = nu[i], -inf before the first, +inf after the last
+    padded, below, ld = work
+    # padded[i + 1] = nu[i], -inf before the first, +inf after the last
     padded[0] = -np.inf
     for i in range(nnu):  # (element loops: an array assignment would compile numba's shape errors)
         padded[i + 1] = nu[i]
@@ -268,39 +275,44 @@ def fused_map_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, tenso
     padded[nnu + 2] = np.inf
     # the per-pixel terms of a block, as rows of one array: LLVM then sees them at fixed distances
     # and the vectorised loop needs no run-time overlap checks between them (once per block, they
-    # took 10% of the kernel with V0–V2 and patches)
-    scratch = np.empty((12, BLOCK))
+    # took 10% of the kernel with V0–V2 and patches; made here, so that LLVM knows their shape);
+    # rows 12-13: the partial sums of the moments
+    scratch = np.empty((14, BLOCK))
+    places = np.empty((2, BLOCK), np.uint64)
     xs, ta, tb, tc, values, tk = scratch[0], scratch[1], scratch[2], scratch[3], scratch[4], scratch[5]
-    d = scratch[6:]  # D terms: partial sums per block position, or (local) the block's own terms
-    places = np.empty((2, BLOCK), np.uint64)  # unsigned indices: no negative-index wraparound code
-    guess = places[0]
+    d = scratch[6:12]  # D terms: partial sums per block position, or (local) the block's own terms
+    guess = places[0]  # places: unsigned indices, with no negative-index wraparound code
     side = places[1]  # 1 or 2: x lies in bin guess, below or above its centre; 0: check
     tiled = _evenly_tiled(nu, dnu)
     last = nnu - 1.0
     dxx, dyy, dzz, dxy, dxz, dyz = d[0], d[1], d[2], d[3], d[4], d[5]
-    npatch = 1 if local is None else local[2].shape[1]
+    npatch = below.shape[0]
     # per patch (one without local) and bin: the three W1 sums, the pixel count, the transported
-    # traceless part (local) and Σ κ|∇u|, in rows of one 64-byte line; the last row of each patch
-    # takes pixels in no bin. below[p, k]: pixels with exactly k thresholds ≤ x
+    # traceless part (local) and Σ κ|∇u|, in rows of one 64-byte line (made here: a row length LLVM
+    # knows); the last row of each patch takes pixels in no bin. below[p, k]: pixels with exactly
+    # k thresholds ≤ x
     sums = np.empty((npatch, nnu + 1, 8))
-    below = np.empty((npatch, nnu + 1), np.int64)
     p, q, uq, nbelow = np.uint64(0), 0.0, 0.0, np.uint64(0)
     one, two, spare = np.uint64(1), np.uint64(2), np.uint64(nnu)
     if local is not None:
-        patch_of, cos_2b, sin_2b = local[0], local[1][0], local[1][1]
-        ld = np.empty((npatch, 6))
+        patch_of, cos_2b, sin_2b = local[0], local[1][0], local[1][1]  # ld: the D sums per patch
     cos_phi, sin_phi = azimuth[0], azimuth[1]
     for sim in range(maps.shape[0]):
         u, u_theta, u_phi = maps[sim, 0], maps[sim, 1], maps[sim, 2]
         if second is not None:
             u11, u22, u12 = second[sim, 3], second[sim, 4], second[sim, 5]
-        mean, std = masked_moments(u, runs)
+        mean, std = masked_moments(u, runs, scratch[12], scratch[13])
         inv_std = 1.0 / std
-        d.fill(0.0)
-        sums.fill(0.0)
-        below.fill(0)
-        if local is not None:
-            ld.fill(0.0)
+        for t in range(npatch):  # zeroed element by element: each ndarray.fill compiles its own code
+            for i in range(nnu + 1):
+                below[t, i] = 0
+                for c in range(8):
+                    sums[t, i, c] = 0.0
+            for c in range(6):
+                ld[t, c] = 0.0
+        for c in range(6):
+            for j in range(BLOCK):
+                d[c, j] = 0.0
         nbad = 0
         k = 0  # index of the block's first pixel among the unmasked ones
         for r in range(runs.shape[0]):
@@ -471,13 +483,13 @@ def fused_batch_tensors(maps, runs, ring, azimuth, weights, nu, dnu, domega, fun
     if nsim == 0:
         return *outputs, local
     if patches is None:
-        fused_map_tensors(*args, *targets, None)
+        fused_map_tensors(workspace(nnu), *args, *targets, None)
         return *outputs, None
     for g, (patch_of, rotation, members) in enumerate(patches.groups):
         part = tuple(np.zeros((nsim, members.size + 1, *o.shape[2:]), o.dtype) for o in local)  # + the pixels of none
         if g > 0:  # the global sums of the first group stand
             targets = tuple(o if o is None or o is maps else np.empty_like(o) for o in targets)
-        fused_map_tensors(*args, *targets, (patch_of, rotation, *part))
+        fused_map_tensors(workspace(nnu, members.size + 1), *args, *targets, (patch_of, rotation, *part))
         for o, p in zip(local, part):
             o[:, members] = p[:, :members.size]
     return *outputs, local
