@@ -221,9 +221,13 @@ def _add_d(ld, patch, d, m):
 
 
 def workspace(nnu: int, npatch: int = 1) -> tuple:
-    """Arrays of :func:`fused_map_tensors` for nnu thresholds and npatch patches, made here: in
-    the kernel, every shape and dtype of ``np.empty`` (and every ``ndarray.fill``) compiles code
-    of its own (with them, the first compile took 0.3 s longer: 2.9 s against 2.6 s)."""
+    """Arrays of one call of :func:`fused_map_tensors` (overwritten) for nnu thresholds and
+    npatch rows of sums (1 without patches; with them, the patches of ``local`` and the row of
+    the pixels of none): the threshold table ``(nnu + 3,)``, ``below (npatch, nnu + 1)`` int64,
+    the pixels with exactly k thresholds ≤ x, and ``ld (npatch, 6)``, the D sums per patch.
+    Made here because in the kernel every ndim and dtype of ``np.empty`` (and every
+    ``ndarray.fill``) compiles code of its own: with them, the first compile took 2.9 s against
+    2.6 s."""
     return np.empty(nnu + 3), np.empty((npatch, nnu + 1), np.int64), np.empty((npatch, 6))
 
 
@@ -233,26 +237,26 @@ def fused_map_tensors(work, maps, runs, ring, azimuth, weights, nu, dnu, domega,
     """Accumulate the CMT and D tensors of each map of a batch (outputs are overwritten) and,
     when asked, the scalar Minkowski sums, over the whole footprint or, with ``local``, per patch.
 
-    work: :func:`workspace`; maps: (nsim, nf, npix) [u, ∂u/∂θ, (1/sinθ)∂u/∂φ, …] (RING);
-    runs: (nrun, 2) [first, stop) pixel ranges of the unmasked pixels, each within one ring, in
-    increasing order; ring: (nrun, 2) cos θ, sin θ of each run's ring; azimuth: (2, n) cos φ,
-    sin φ of the unmasked pixels; weights: (n,) their D weights; nu: (nnu,) increasing bin
-    centres; dnu: bin width; domega: pixel solid angle (sr). Outputs, per map: tensor (nsim, nnu, 3), counts
-    (nsim, nnu) pixels per bin, dtensor (nsim, 6), moments (nsim, 3): the (mean, std) used to
-    rescale the field and the count of NaN, infinite or UNSEEN values among the maps at the
-    unmasked pixels (if that count is not 0 or the std is 0, the map's outputs are meaningless
-    and must be discarded); above (nsim, nnu) int64 or None: the unmasked pixels with rescaled
-    value x ≥ ν_i; second: None or the maps themselves, with fields 3-5 [u_;θθ, u_;φφ, u_;θφ],
-    and curvature (nsim, nnu) or None: ``ΔΩ/Δν Σ_bin κ|∇x|``, κ|∇x| = (2 x_;θ x_;φ x_;θφ −
+    work: :func:`workspace` (its npatch that of ``local``, else 1); maps: (nsim, nf, npix) [u,
+    ∂u/∂θ, (1/sinθ)∂u/∂φ, …] (RING); runs: (nrun, 2) [first, stop) pixel ranges of the unmasked
+    pixels, each within one ring, in increasing order; ring: (nrun, 2) cos θ, sin θ of each run's
+    ring; azimuth: (2, n) cos φ, sin φ of the unmasked pixels; weights: (n,) their D weights; nu:
+    (nnu,) increasing bin centres; dnu: bin width; domega: pixel solid angle (sr). Outputs, per map:
+    tensor (nsim, nnu, 3), counts (nsim, nnu) pixels per bin, dtensor (nsim, 6), moments (nsim, 3):
+    the (mean, std) used to rescale the field and the count of NaN, infinite or UNSEEN values among
+    the maps at the unmasked pixels (if that count is not 0 or the std is 0, the map's outputs are
+    meaningless and must be discarded); above (nsim, nnu) int64 or None: the unmasked pixels with
+    rescaled value x ≥ ν_i; second: None or the maps themselves, with fields 3-5 [u_;θθ, u_;φφ,
+    u_;θφ], and curvature (nsim, nnu) or None: ``ΔΩ/Δν Σ_bin κ|∇x|``, κ|∇x| = (2 x_;θ x_;φ x_;θφ −
     x_;θ² x_;φφ − x_;φ² x_;θθ)/|∇x|². local: None or disjoint patches ``(patch (n,), rotation
-    (2, n), ltensor (nsim, npatch, nnu, 3), lqu (nsim, npatch, nnu, 2), lcounts (nsim, npatch,
-    nnu), ldtensor (nsim, npatch, 6), labove (nsim, npatch, nnu), lcurvature (nsim, npatch,
-    nnu))``: the patch of every unmasked pixel (each pixel in one), the (cos 2β, sin 2β) of its
-    transport to the patch centre (:mod:`ensemble.patches`), and the outputs above per patch,
-    with lqu the traceless part (a − b, −2c) of W1 rotated by −2β (in the transported frame);
-    labove and lcurvature only with above and curvature. The global outputs are then the sums
-    over the patches. Each optional output is compiled in only when given (numba prunes the
-    branches on None); the loop over the maps is compiled in, so that a batch is one call.
+    (2, n), ltensor (nsim, npatch, nnu, 3), lqu (nsim, npatch, nnu, 2), lcounts (nsim, npatch, nnu),
+    ldtensor (nsim, npatch, 6), labove (nsim, npatch, nnu), lcurvature (nsim, npatch, nnu))``: the
+    patch of every unmasked pixel (each pixel in one), the (cos 2β, sin 2β) of its transport to the
+    patch centre (:mod:`ensemble.patches`), and the outputs above per patch, with lqu the traceless
+    part (a − b, −2c) of W1 rotated by −2β (in the transported frame); labove and lcurvature only
+    with above and curvature. The global outputs are then the sums over the patches. Each optional
+    output is compiled in only when given (numba prunes the branches on None); the loop over the
+    maps is compiled in, so that a batch is one call.
 
     The bin of a pixel is guessed from its rescaled value x (its bin coordinate). On bins that
     tile an interval evenly (:func:`_evenly_tiled`), a pixel whose coordinate lies
@@ -266,8 +270,7 @@ def fused_map_tensors(work, maps, runs, ring, azimuth, weights, nu, dnu, domega,
     nnu = nu.size
     inv_step = (nnu - 1) / (nu[-1] - nu[0]) if nnu > 1 else 0.0
     start = nu[0] + half
-    padded, below, ld = work
-    # padded[i + 1] = nu[i], -inf before the first, +inf after the last
+    padded, below, ld = work  # padded[i + 1] = nu[i], -inf before the first, +inf after the last
     padded[0] = -np.inf
     for i in range(nnu):  # (element loops: an array assignment would compile numba's shape errors)
         padded[i + 1] = nu[i]
@@ -281,21 +284,20 @@ def fused_map_tensors(work, maps, runs, ring, azimuth, weights, nu, dnu, domega,
     places = np.empty((2, BLOCK), np.uint64)
     xs, ta, tb, tc, values, tk = scratch[0], scratch[1], scratch[2], scratch[3], scratch[4], scratch[5]
     d = scratch[6:12]  # D terms: partial sums per block position, or (local) the block's own terms
-    guess = places[0]  # places: unsigned indices, with no negative-index wraparound code
-    side = places[1]  # 1 or 2: x lies in bin guess, below or above its centre; 0: check
+    guess = places[0]  # unsigned indices: no negative-index wraparound code
+    side = places[1]  # 1 or 2: x lies in bin guess, below or above its centre; 0: check (uint64, as guess)
     tiled = _evenly_tiled(nu, dnu)
     last = nnu - 1.0
     dxx, dyy, dzz, dxy, dxz, dyz = d[0], d[1], d[2], d[3], d[4], d[5]
     npatch = below.shape[0]
     # per patch (one without local) and bin: the three W1 sums, the pixel count, the transported
     # traceless part (local) and Σ κ|∇u|, in rows of one 64-byte line (made here: a row length LLVM
-    # knows); the last row of each patch takes pixels in no bin. below[p, k]: pixels with exactly
-    # k thresholds ≤ x
+    # knows); the last row of each patch takes pixels in no bin
     sums = np.empty((npatch, nnu + 1, 8))
     p, q, uq, nbelow = np.uint64(0), 0.0, 0.0, np.uint64(0)
     one, two, spare = np.uint64(1), np.uint64(2), np.uint64(nnu)
     if local is not None:
-        patch_of, cos_2b, sin_2b = local[0], local[1][0], local[1][1]  # ld: the D sums per patch
+        patch_of, cos_2b, sin_2b = local[0], local[1][0], local[1][1]
     cos_phi, sin_phi = azimuth[0], azimuth[1]
     for sim in range(maps.shape[0]):
         u, u_theta, u_phi = maps[sim, 0], maps[sim, 1], maps[sim, 2]
@@ -384,7 +386,7 @@ def fused_map_tensors(work, maps, runs, ring, azimuth, weights, nu, dnu, domega,
                     if side[j]:  # x lies in bin i, away from its edges and centre
                         row, rows = i, one
                         if above is not None:
-                            nbelow = i + np.uint64(side[j] - 1)
+                            nbelow = i + side[j] - one
                     elif x - padded[i] >= half and x - padded[i + one] < half and x - padded[i + two] < -half:
                         # the guess is right and x lies in bin i or in none (the spare last row)
                         row, rows = (i if x - padded[i + one] >= -half else spare), one
